@@ -1,0 +1,1 @@
+"""flexarm_bringup: the paper's cases, the ``flexarm`` CLI, launch files and experiment tooling."""
