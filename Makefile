@@ -1,0 +1,81 @@
+# flexarm: bare-machine workflow (no ROS 2 distribution needed).
+#   make setup  - .venv from requirements.txt, CMake path fix, colcon build into install/
+#   make test   - ruff + pytest (through env.sh)
+#   make run    - the demo
+#   make clean  - remove build/ install/ log/ and caches (keeps .venv); make distclean also .venv
+# See README.md.
+
+SHELL := /bin/bash
+.SHELLFLAGS := -eu -o pipefail -c
+.DEFAULT_GOAL := setup
+.DELETE_ON_ERROR:
+
+ROOT := $(patsubst %/,%,$(dir $(abspath $(lastword $(MAKEFILE_LIST)))))
+PYTHON ?= python3
+VENV := $(ROOT)/.venv
+VPY := $(VENV)/bin/python
+PACKAGES := flexarm_interfaces flexarm_plant flexarm_observer flexarm_bringup
+
+# Stamps live inside the trees they describe, so removing .venv or install/ forces a redo.
+VENV_STAMP := $(VENV)/.flexarm-venv.stamp
+BUILD_STAMP := $(ROOT)/install/.flexarm-build.stamp
+PKG_FILES := $(shell cd $(ROOT) && find $(PACKAGES) -type f -not -path '*/__pycache__/*' 2>/dev/null)
+
+# Every DDS process stays on this machine (see README); values from the caller win.
+ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+OPENBLAS_NUM_THREADS ?= 1
+export ROS_AUTOMATIC_DISCOVERY_RANGE OPENBLAS_NUM_THREADS
+
+# Extra arguments for pytest, e.g. make test PYTEST_ARGS='-m "not integration" -x'
+PYTEST_ARGS ?=
+
+# This machine's pip configuration names local index folders that may not exist; drop that noise.
+PIP_NOISE := is ignored: it is neither a file nor a directory
+
+IN_ENV := cd $(ROOT) && source ./env.sh &&
+
+.PHONY: setup venv build test lint run clean distclean
+
+setup: $(BUILD_STAMP)
+
+venv: $(VENV_STAMP)
+
+build: $(BUILD_STAMP)
+
+$(VENV_STAMP): $(ROOT)/requirements.txt $(ROOT)/tools/fix_wheel_cmake_paths.py
+	test -x $(VPY) || $(PYTHON) -m venv $(VENV)
+	$(VPY) -m pip install --require-virtualenv -q -r $(ROOT)/requirements.txt 2>&1 \
+	  | { grep -v "$(PIP_NOISE)" || true; }
+	$(VPY) $(ROOT)/tools/fix_wheel_cmake_paths.py $(VENV)
+	touch $(VENV)/COLCON_IGNORE
+	touch $@
+
+# The build sees only the venv as underlay (pitfall 3), whatever the calling shell has sourced.
+$(BUILD_STAMP): $(VENV_STAMP) $(addprefix $(ROOT)/,$(PKG_FILES))
+	cd $(ROOT) && unset PYTHONPATH COLCON_PREFIX_PATH && \
+	  export VIRTUAL_ENV=$(VENV) PATH=$(VENV)/bin:$$PATH \
+	    AMENT_PREFIX_PATH=$(VENV) CMAKE_PREFIX_PATH=$(VENV) && \
+	  $(VENV)/bin/colcon --log-base log build \
+	    --base-paths $(PACKAGES) \
+	    --build-base build --install-base install \
+	    --event-handlers console_cohesion+ \
+	    --cmake-args -DPython3_EXECUTABLE=$(VPY) -DBUILD_TESTING=OFF
+	touch $@
+
+lint: setup
+	$(IN_ENV) ruff check .
+
+# ruff first, then pytest even if ruff failed (both verdicts in one run); fails if either did.
+test: setup
+	$(IN_ENV) rc=0; ruff check . || rc=$$?; python -m pytest $(PYTEST_ARGS) || rc=$$?; exit $$rc
+
+# --- run: the demo. ONE line; the lead replaces it when the CLI grows. ---
+run: setup
+	$(IN_ENV) flexarm cases && flexarm equilibrium --case fig8
+
+clean:
+	rm -rf $(ROOT)/build $(ROOT)/install $(ROOT)/log $(ROOT)/.pytest_cache $(ROOT)/.ruff_cache
+	find $(ROOT) -path $(VENV) -prune -o -name __pycache__ -type d -prune -exec rm -rf {} +
+
+distclean: clean
+	rm -rf $(VENV)

@@ -1,0 +1,21 @@
+cmake_minimum_required(VERSION 3.16)
+project(flexarm_interfaces)
+
+find_package(ament_cmake REQUIRED)
+find_package(rosidl_default_generators REQUIRED)
+find_package(std_msgs REQUIRED)
+find_package(geometry_msgs REQUIRED)
+find_package(builtin_interfaces REQUIRED)
+
+rosidl_generate_interfaces(${PROJECT_NAME}
+  "msg/TipMeasurement.msg"
+  "msg/JointCommand.msg"
+  "msg/PlantState.msg"
+  "msg/ObserverState.msg"
+  "srv/Reset.srv"
+  DEPENDENCIES std_msgs geometry_msgs builtin_interfaces
+)
+
+ament_export_dependencies(rosidl_default_runtime)
+
+ament_package()
