@@ -47,7 +47,9 @@ def test_p_and_r_are_the_derivatives_of_q():
     ph = (1.0, -0.3, 0.9)
 
     def q_at(t):
-        return rotation(th[0] + th[1] * t + th[2] * t * t / 2, ph[0] + ph[1] * t + ph[2] * t * t / 2)
+        return rotation(
+            th[0] + th[1] * t + th[2] * t * t / 2, ph[0] + ph[1] * t + ph[2] * t * t / 2
+        )
 
     dq = (q_at(t0 + h) - q_at(t0 - h)) / (2 * h)
     ddq = (q_at(t0 + h) - 2 * q_at(t0) + q_at(t0 - h)) / h**2
@@ -78,7 +80,9 @@ def test_eq_12_is_the_horizontal_special_case():
     z[1], z[3] = math.pi / 2, 0.0  # phi = 90 deg, phi_dot = 0
     u1 = 0.8
     f_y = dyn.forcing(z, (u1, 0.0))[2 : 2 + dyn.n]
-    expected = -u1 * dyn.lever + z[2] ** 2 * z[dyn.layout.u_y]  # eq (12): F_y = -th'' (X+d) + th'^2 U_y
+    expected = (
+        -u1 * dyn.lever + z[2] ** 2 * z[dyn.layout.u_y]
+    )  # eq (12): F_y = -th'' (X+d) + th'^2 U_y
     np.testing.assert_allclose(f_y, expected, rtol=1e-14, atol=1e-15)
 
 
@@ -88,8 +92,9 @@ def test_linear_split_reproduces_the_derivative():
     u = (0.2, 0.5)
     g = np.zeros(z.size)
     g[dyn.layout.forcing_rows] = dyn.forcing(z, u)
-    np.testing.assert_allclose(dyn.linear_operator() @ z + g, dyn.derivative(z, u), rtol=1e-12,
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        dyn.linear_operator() @ z + g, dyn.derivative(z, u), rtol=1e-12, atol=1e-9
+    )
 
 
 def held_joint_run(damping: float):
@@ -110,14 +115,22 @@ def test_energy_is_conserved_with_joints_still_and_no_damping():
     dyn, z0, z, energies = held_joint_run(0.0)
     m, lay = dyn.model, dyn.layout
     # the size of the terms that must cancel: kinetic + strain + |gravity| at the end
-    scale = (0.5 * m.mass @ (z[lay.u_y_dot] ** 2 + z[lay.u_z_dot] ** 2)
-             + 0.5 * z[lay.u_z] @ m.stiffness @ z[lay.u_z]
-             + abs(m.gravity * math.sin(z[1]) * m.mass @ z[lay.u_z]))
+    scale = (
+        0.5 * m.mass @ (z[lay.u_y_dot] ** 2 + z[lay.u_z_dot] ** 2)
+        + 0.5 * z[lay.u_z] @ m.stiffness @ z[lay.u_z]
+        + abs(m.gravity * math.sin(z[1]) * m.mass @ z[lay.u_z])
+    )
     assert scale > 100.0  # joules: a real vibration, not a trivial state
     assert np.max(np.abs(energies - energies[0])) <= 1e-10 * scale
     # and the reference integrator of the same equations agrees
-    sol = solve_ivp(lambda _t, y: dyn.derivative(y, (0.0, 0.0)), (0, 2.0), z0, method="DOP853",
-                    rtol=1e-11, atol=1e-13)
+    sol = solve_ivp(
+        lambda _t, y: dyn.derivative(y, (0.0, 0.0)),
+        (0, 2.0),
+        z0,
+        method="DOP853",
+        rtol=1e-11,
+        atol=1e-13,
+    )
     assert dyn.mechanical_energy(sol.y[:, -1]) == pytest.approx(energies[0], abs=1e-8 * scale)
     np.testing.assert_allclose(sol.y[:, -1][: 4 + 2 * dyn.n], z[: 4 + 2 * dyn.n], atol=1e-8)
 
@@ -158,8 +171,9 @@ def test_etdrk4_is_fourth_order_on_a_nonlinear_problem():
         return np.array([0.0, -0.5 * z[0] ** 3 + math.sin(z[1] * 0.01)])
 
     z0 = np.array([0.3, 0.0])
-    ref = solve_ivp(lambda _t, y: op @ y + g(y), (0, 1.0), z0, method="DOP853", rtol=1e-13,
-                    atol=1e-14).y[:, -1]
+    ref = solve_ivp(
+        lambda _t, y: op @ y + g(y), (0, 1.0), z0, method="DOP853", rtol=1e-13, atol=1e-14
+    ).y[:, -1]
     errors = []
     for steps in (20, 40, 80):
         scheme = ExponentialRK4(op, 1.0 / steps)
@@ -181,7 +195,8 @@ def test_integrator_agrees_with_dop853(name, max_step):
     # and it converges: a finer step is more accurate
     finer, _ = manoeuvre.run_exponential(max_step / 2)
     assert np.max(np.abs(finer[:, rows] - reference[:, rows])) < np.max(
-        np.abs(ours[:, rows] - reference[:, rows]))
+        np.abs(ours[:, rows] - reference[:, rows])
+    )
 
 
 def test_static_state_is_an_equilibrium():
@@ -215,8 +230,16 @@ def test_joint_torques_static_limit_eq_34():
 
 def test_joint_torques_rigid_motion_eq_32():
     # a very stiff arm moving rigidly: T_theta -> (32)
-    params = ArmParameters(length=1.0, outer_radius=0.05, inner_radius=0.0, elements=4,
-                           youngs_modulus=1e16, tip_payload=2.0, gravity=0.0, hub_inertia=0.3)
+    params = ArmParameters(
+        length=1.0,
+        outer_radius=0.05,
+        inner_radius=0.0,
+        elements=4,
+        youngs_modulus=1e16,
+        tip_payload=2.0,
+        gravity=0.0,
+        hub_inertia=0.3,
+    )
     model = ArmModel(params)
     dyn = ArmDynamics(model, 0.1)
     z = dyn.layout.pack(0.0, 1.0, np.zeros(4), np.zeros(4), theta_dot=0.0, phi_dot=0.0)

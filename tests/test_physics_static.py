@@ -88,8 +88,11 @@ def test_condensed_stiffness_is_the_cantilever_flexibility(n):
 
 
 def beam(n: int, payload: float = 18.14) -> ArmModel:
-    return ArmModel(ArmParameters(length=6.096, outer_radius=0.0254, inner_radius=0.02286,
-                                  elements=n, tip_payload=payload))
+    return ArmModel(
+        ArmParameters(
+            length=6.096, outer_radius=0.0254, inner_radius=0.02286, elements=n, tip_payload=payload
+        )
+    )
 
 
 @pytest.mark.parametrize("n", [2, 4, 12, 48])
@@ -113,13 +116,19 @@ def cantilever_frequencies(model: ArmModel, count: int) -> np.ndarray:
     ratio = p.tip_payload / beam_mass
 
     def equation(bl: float) -> float:
-        return (1 + math.cos(bl) * math.cosh(bl)
-                + ratio * bl * (math.cos(bl) * math.sinh(bl) - math.sin(bl) * math.cosh(bl)))
+        return (
+            1
+            + math.cos(bl) * math.cosh(bl)
+            + ratio * bl * (math.cos(bl) * math.sinh(bl) - math.sin(bl) * math.cosh(bl))
+        )
 
     grid = np.linspace(0.05, 20, 20000)
     values = [equation(b) for b in grid]
-    roots = [brentq(equation, grid[i], grid[i + 1]) for i in range(len(grid) - 1)
-             if values[i] * values[i + 1] < 0][:count]
+    roots = [
+        brentq(equation, grid[i], grid[i + 1])
+        for i in range(len(grid) - 1)
+        if values[i] * values[i + 1] < 0
+    ][:count]
     e_i = p.youngs_modulus * model.second_moment
     return (np.array(roots) / p.length) ** 2 * math.sqrt(e_i / (p.density * model.area))
 
@@ -142,8 +151,14 @@ def test_natural_frequencies_converge_to_euler_bernoulli(payload):
 
 
 def test_modal_damping_gives_each_beam_mode_the_ratio():
-    params = ArmParameters(length=3.0, outer_radius=0.0254, inner_radius=0.02286, elements=8,
-                           tip_payload=5.0, damping_ratio=0.002)
+    params = ArmParameters(
+        length=3.0,
+        outer_radius=0.0254,
+        inner_radius=0.02286,
+        elements=8,
+        tip_payload=5.0,
+        damping_ratio=0.002,
+    )
     model = ArmModel(params)
     from flexarm_plant.model import generalized_modes
 

@@ -52,8 +52,17 @@ class Manoeuvre:
         gains = node_parameters(case, "observer").get("coarse_gains", [40.0, 40.0])
         equilibrium = arm_case.equilibrium()
         dynamics = ArmDynamics(arm_case.model(), equilibrium.slide)
-        return cls(case, dynamics, arm_case.initial_state(dynamics), equilibrium.theta,
-                   equilibrium.phi, float(gains[0]), float(gains[1]), sample_period, duration)
+        return cls(
+            case,
+            dynamics,
+            arm_case.initial_state(dynamics),
+            equilibrium.theta,
+            equilibrium.phi,
+            float(gains[0]),
+            float(gains[1]),
+            sample_period,
+            duration,
+        )
 
     @property
     def samples(self) -> int:
@@ -88,8 +97,14 @@ class Manoeuvre:
         start = time.perf_counter()
         for k in range(self.samples):
             u = self.control(z)
-            sol = solve_ivp(lambda _t, y, u=u: derivative(y, u), (0.0, self.sample_period), z,
-                            method="DOP853", rtol=rtol, atol=rtol * 1e-3)
+            sol = solve_ivp(
+                lambda _t, y, u=u: derivative(y, u),
+                (0.0, self.sample_period),
+                z,
+                method="DOP853",
+                rtol=rtol,
+                atol=rtol * 1e-3,
+            )
             if not sol.success:
                 raise RuntimeError(f"DOP853 failed at sample {k}: {sol.message}")
             z = sol.y[:, -1]
@@ -97,8 +112,9 @@ class Manoeuvre:
         return out, time.perf_counter() - start
 
 
-def benchmark_case(case: str, tolerance: float = 1e-6, sample_period: float = 0.01,
-                   duration: float = 1.5) -> dict:
+def benchmark_case(
+    case: str, tolerance: float = 1e-6, sample_period: float = 0.01, duration: float = 1.5
+) -> dict:
     """Benchmark one case; returns the JSON record of ``flexarm bench plant``."""
     manoeuvre = Manoeuvre.for_case(case, sample_period, duration)
     rows = manoeuvre.position_rows()

@@ -21,7 +21,7 @@ _CASE_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 
 def config_dir() -> Path:
-    """Where the case files are: ``$FLEXARM_CONFIG_DIR``, the installed share, or the source tree."""
+    """The case-file folder: ``$FLEXARM_CONFIG_DIR``, the source tree, or the installed share."""
     env = os.environ.get("FLEXARM_CONFIG_DIR")
     if env:
         return Path(env)
@@ -40,7 +40,9 @@ def config_dir() -> Path:
         candidate = parent / "share" / PACKAGE / "config"
         if candidate.is_dir():
             return candidate
-    raise FileNotFoundError("cannot find the flexarm_bringup config directory; set FLEXARM_CONFIG_DIR")
+    raise FileNotFoundError(
+        "cannot find the flexarm_bringup config directory; set FLEXARM_CONFIG_DIR"
+    )
 
 
 def case_names() -> list[str]:

@@ -24,7 +24,7 @@ COMMAND_MODULES = (
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flexarm",
-        description="Flexible robot arm (Lee, Haynes, Wang, Tsai): physics, control and the ROS 2 graph.",
+        description="Flexible robot arm (Lee, Haynes, Wang, Tsai): physics, control, ROS 2 graph.",
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     subparsers.required = True

@@ -40,8 +40,12 @@ def print_table(rows: Sequence[Sequence[Any]], headers: Sequence[str]) -> None:
     cells = [[str(h) for h in headers]] + [[format_value(c) for c in row] for row in rows]
     widths = [max(len(row[i]) for row in cells) for i in range(len(headers))]
     for index, row in enumerate(cells):
-        print("  ".join(cell.rjust(width) if index else cell.ljust(width)
-                        for cell, width in zip(row, widths, strict=True)))
+        print(
+            "  ".join(
+                cell.rjust(width) if index else cell.ljust(width)
+                for cell, width in zip(row, widths, strict=True)
+            )
+        )
         if index == 0:
             print("  ".join("-" * width for width in widths))
 

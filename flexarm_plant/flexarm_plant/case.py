@@ -113,7 +113,8 @@ def arm_case_from_parameters(params: Mapping[str, Any]) -> ArmCase:
     deflection = p["initial_deflection"]
     if deflection not in INITIAL_DEFLECTIONS:
         raise ValueError(
-            f"parameter 'initial_deflection' must be one of {INITIAL_DEFLECTIONS}, got {deflection!r}"
+            f"parameter 'initial_deflection' must be one of {INITIAL_DEFLECTIONS}, "
+            f"got {deflection!r}"
         )
     payload_weight = _number(p, "tip_payload_lbf") * POUND_FORCE
     arm = ArmParameters(

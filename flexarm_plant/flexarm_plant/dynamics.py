@@ -86,8 +86,9 @@ def rotation(theta: float, phi: float) -> np.ndarray:
     return np.array([[sp * ct, -st, -cp * ct], [sp * st, ct, -cp * st], [cp, 0.0, sp]])
 
 
-def rotation_rates(phi: float, theta_dot: float, phi_dot: float, theta_ddot: float,
-                   phi_ddot: float) -> tuple[np.ndarray, np.ndarray]:
+def rotation_rates(
+    phi: float, theta_dot: float, phi_dot: float, theta_ddot: float, phi_ddot: float
+) -> tuple[np.ndarray, np.ndarray]:
     """``P = Q^T Q''`` (eq 10, corrected) and ``R = 2 Q^T Q'`` (eq 11)."""
     sp, cp = math.sin(phi), math.cos(phi)
     td, pd, tdd, pdd = theta_dot, phi_dot, theta_ddot, phi_ddot
@@ -98,8 +99,9 @@ def rotation_rates(phi: float, theta_dot: float, phi_dot: float, theta_ddot: flo
             [-pdd + sp * cp * td * td, cp * tdd, -cp * cp * td * td - pd * pd],
         ]
     )
-    r = np.array([[0.0, -2 * sp * td, 2 * pd], [2 * sp * td, 0.0, -2 * cp * td],
-                  [-2 * pd, 2 * cp * td, 0.0]])
+    r = np.array(
+        [[0.0, -2 * sp * td, 2 * pd], [2 * sp * td, 0.0, -2 * cp * td], [-2 * pd, 2 * cp * td, 0.0]]
+    )
     return p, r
 
 
@@ -126,7 +128,7 @@ class ArmDynamics:
 
     # -- linear / forcing split ---------------------------------------------------------
     def linear_operator(self) -> np.ndarray:
-        """Constant ``L`` of ``z' = L z + g``: kinematics plus ``-m^{-1}K``, ``-m^{-1}D`` (eq 89)."""
+        """Constant ``L`` of ``z' = L z + g``: kinematics, ``-m^{-1}K`` and ``-m^{-1}D`` (89)."""
         n = self.n
         op = np.zeros((4 * n + 4, 4 * n + 4))
         op[0, 2] = op[1, 3] = 1.0
@@ -139,7 +141,7 @@ class ArmDynamics:
         return op
 
     def forcing(self, z: np.ndarray, u) -> np.ndarray:
-        """Forcing ``[u_1, u_2, F_y(1..n), F_z(1..n)]`` on ``layout.forcing_rows``, eqs (21)-(22)."""
+        """Forcing ``[u_1, u_2, F_y(1..n), F_z(1..n)]`` on ``layout.forcing_rows``, (21)-(22)."""
         n = self.n
         u1, u2 = float(u[0]), float(u[1])
         phi, td, pd = float(z[1]), float(z[2]), float(z[3])
@@ -148,9 +150,22 @@ class ArmDynamics:
         # rows: coefficients of [X_i + d, U_y, U_z, U_y', U_z', 1] in F_y (21) and F_z (22)
         coeff = np.array(
             [
-                [-(sp * u1 + 2 * cp * pd * td), tt, cp * u1 - 2 * sp * pd * td, 0.0, 2 * cp * td, 0.0],
-                [u2 - sp * cp * tt, -cp * u1, cp * cp * tt + pd * pd, -2 * cp * td, 0.0,
-                 -self._gravity * sp],
+                [
+                    -(sp * u1 + 2 * cp * pd * td),
+                    tt,
+                    cp * u1 - 2 * sp * pd * td,
+                    0.0,
+                    2 * cp * td,
+                    0.0,
+                ],
+                [
+                    u2 - sp * cp * tt,
+                    -cp * u1,
+                    cp * cp * tt + pd * pd,
+                    -2 * cp * td,
+                    0.0,
+                    -self._gravity * sp,
+                ],
             ]
         )
         self._basis[1:5] = z[4:].reshape(4, n)
@@ -192,7 +207,9 @@ class ArmDynamics:
     def tip_angles(self, z: np.ndarray) -> tuple[float, float]:
         """``(theta_tip, phi_tip)`` (rad), eqs (94)-(95)."""
         x, y, zz = self.tip_position(z)
-        return math.atan2(y, x), math.acos(max(-1.0, min(1.0, zz / math.sqrt(x * x + y * y + zz * zz))))
+        return math.atan2(y, x), math.acos(
+            max(-1.0, min(1.0, zz / math.sqrt(x * x + y * y + zz * zz)))
+        )
 
     def accelerations(self, z: np.ndarray, u) -> np.ndarray:
         """Nodal accelerations ``(U_y'', U_z'')`` (m/s^2), shape ``(2, n)``."""
@@ -230,8 +247,11 @@ class ArmDynamics:
         hub_inertia = p_.hub_inertia + p_.hub_mass * hub_lever**2
         t_theta = float(np.sum(f[:, 0] * xs[:, 1] - f[:, 1] * xs[:, 0]))
         t_theta += hub_inertia * (sp * sp * u[0] + 2 * sp * cp * pd * td)  # eq (30)
-        t_phi = float(np.sum(f[:, 2] * (xs[:, 0] * ct + xs[:, 1] * st)
-                             - xs[:, 2] * (f[:, 0] * ct + f[:, 1] * st)))
+        t_phi = float(
+            np.sum(
+                f[:, 2] * (xs[:, 0] * ct + xs[:, 1] * st) - xs[:, 2] * (f[:, 0] * ct + f[:, 1] * st)
+            )
+        )
         t_phi += hub_inertia * (u[1] - sp * cp * td * td) + p_.hub_mass * m.gravity * hub_lever * sp
         return t_theta, t_phi
 

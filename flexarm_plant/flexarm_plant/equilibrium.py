@@ -62,7 +62,9 @@ class Equilibrium:
         return float(self.u_z[-1])
 
 
-def solve_target(model: ArmModel, target: Target, require_positive_slide: bool = False) -> Equilibrium:
+def solve_target(
+    model: ArmModel, target: Target, require_positive_slide: bool = False
+) -> Equilibrium:
     """Solve eqs (25)-(29) for the final state that reaches ``target``.
 
     With ``k = delta_0 / r^t < 1`` the scalar equation

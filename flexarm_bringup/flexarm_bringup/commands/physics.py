@@ -30,7 +30,9 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("modes", help="natural frequencies and static tip sag of an arm")
     p.add_argument("--case", required=True)
-    p.add_argument("--elements", type=int, default=None, help="number of elements (default: plant's)")
+    p.add_argument(
+        "--elements", type=int, default=None, help="number of elements (default: plant's)"
+    )
     _add_json(p)
     p.set_defaults(func=cmd_modes)
 
@@ -49,20 +51,42 @@ def cmd_cases(args) -> int:
     for name in case_names():
         plant = node_parameters(name, "plant")
         observer = node_parameters(name, "observer")
-        records.append({"case": name, "file": str(case_path(name)), "plant": plant, "observer": observer})
+        records.append(
+            {"case": name, "file": str(case_path(name)), "plant": plant, "observer": observer}
+        )
     if args.json:
         print_json(records)
         return 0
     rows = []
     for r in records:
         p, o = r["plant"], r["observer"]
-        rows.append([
-            r["case"], p["length_in"], p["outer_radius_in"], p["inner_radius_in"], p["target_radius_in"],
-            o.get("coarse_gains"), o.get("control_shift"), o.get("observer_shift"),
-            "unified" if o.get("unified") else o.get("sample_period"),
-        ])
-    print_table(rows, ["case", "l (in)", "r_o (in)", "r_i (in)", "r^t (in)", "c, d",
-                       "lambda_0", "gamma_0", "dt (s)"])
+        rows.append(
+            [
+                r["case"],
+                p["length_in"],
+                p["outer_radius_in"],
+                p["inner_radius_in"],
+                p["target_radius_in"],
+                o.get("coarse_gains"),
+                o.get("control_shift"),
+                o.get("observer_shift"),
+                "unified" if o.get("unified") else o.get("sample_period"),
+            ]
+        )
+    print_table(
+        rows,
+        [
+            "case",
+            "l (in)",
+            "r_o (in)",
+            "r_i (in)",
+            "r^t (in)",
+            "c, d",
+            "lambda_0",
+            "gamma_0",
+            "dt (s)",
+        ],
+    )
     return 0
 
 
@@ -107,10 +131,14 @@ def cmd_modes(args) -> int:
     if args.json:
         print_json(record)
         return 0
-    print(f"{record['case']}: {record['elements']} elements; static tip deflection "
-          f"(horizontal, full g, payload) {record['static_tip_deflection_m']:.6g} m")
-    print_table([[i + 1, w, w / (2 * math.pi)] for i, w in enumerate(record["frequencies_rad_s"])],
-                ["mode", "omega (rad/s)", "f (Hz)"])
+    print(
+        f"{record['case']}: {record['elements']} elements; static tip deflection "
+        f"(horizontal, full g, payload) {record['static_tip_deflection_m']:.6g} m"
+    )
+    print_table(
+        [[i + 1, w, w / (2 * math.pi)] for i, w in enumerate(record["frequencies_rad_s"])],
+        ["mode", "omega (rad/s)", "f (Hz)"],
+    )
     return 0
 
 
@@ -127,10 +155,30 @@ def cmd_bench(args) -> int:
         return 0
     print(single_core_note())
     print_table(
-        [[r["case"], r["step_s"], r["max_abs_error"], r["real_time_factor"], r["reference_rtol"],
-          r["reference_max_abs_error"], r["reference_real_time_factor"], r["speedup"],
-          r["real_time_factor_1ms"]] for r in records],
-        ["case", "step (s)", "error", "RTF", "DOP853 rtol", "DOP853 error", "DOP853 RTF",
-         "speedup", "RTF at 1 ms"],
+        [
+            [
+                r["case"],
+                r["step_s"],
+                r["max_abs_error"],
+                r["real_time_factor"],
+                r["reference_rtol"],
+                r["reference_max_abs_error"],
+                r["reference_real_time_factor"],
+                r["speedup"],
+                r["real_time_factor_1ms"],
+            ]
+            for r in records
+        ],
+        [
+            "case",
+            "step (s)",
+            "error",
+            "RTF",
+            "DOP853 rtol",
+            "DOP853 error",
+            "DOP853 RTF",
+            "speedup",
+            "RTF at 1 ms",
+        ],
     )
     return 0
