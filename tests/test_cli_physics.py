@@ -1,0 +1,55 @@
+"""The ``flexarm`` CLI's physics commands, run as the installed console script."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+
+import pytest
+
+from flexarm_bringup.cases import node_parameters
+from flexarm_plant.case import arm_case_from_parameters
+
+def run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    flexarm = shutil.which("flexarm")
+    assert flexarm, "flexarm is not on PATH: run the suite through env.sh (make test)"
+    return subprocess.run([flexarm, *args], capture_output=True, text=True, timeout=120,
+                          check=check)
+
+
+def test_cases_lists_every_figure():
+    records = json.loads(run("cases", "--json").stdout)
+    names = [r["case"] for r in records]
+    assert names == ["fig6", "fig7", "fig8", "fig9", "fig10", "fig11", "fig12"]
+    assert all("plant" in r and "observer" in r for r in records)
+    table = run("cases").stdout
+    assert "fig12" in table and "lambda_0" in table
+
+
+def test_equilibrium_json_fields_and_values():
+    record = json.loads(run("equilibrium", "--case", "fig8", "--json").stdout)
+    assert set(record) == {"case", "theta_f_deg", "phi_f_deg", "slide_m", "tip_deflection_m",
+                           "payload_ratio"}
+    eq = arm_case_from_parameters(node_parameters("fig8", "plant")).equilibrium()
+    assert record["phi_f_deg"] == pytest.approx(math.degrees(eq.phi), abs=1e-12)
+    assert record["slide_m"] == pytest.approx(eq.slide, abs=1e-12)
+    assert record["tip_deflection_m"] < 0
+
+
+def test_modes_json_is_ascending_and_elements_apply():
+    record = json.loads(run("modes", "--case", "fig6", "--elements", "4", "--json").stdout)
+    assert set(record) == {"case", "elements", "frequencies_rad_s", "static_tip_deflection_m"}
+    assert record["elements"] == 4 and len(record["frequencies_rad_s"]) == 4
+    assert record["frequencies_rad_s"] == sorted(record["frequencies_rad_s"])
+    plant = json.loads(run("modes", "--case", "fig6", "--json").stdout)
+    assert plant["elements"] == 12
+
+
+def test_bad_input_is_a_clear_error():
+    result = run("equilibrium", "--case", "fig99", check=False)
+    assert result.returncode == 2
+    assert "unknown case" in result.stderr and "Traceback" not in result.stderr
+    result = run("modes", "--case", "fig8", "--elements", "0", check=False)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
