@@ -1,0 +1,353 @@
+"""The controller object: parameters, exact discretisation, the sample, the switch, variants."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def _ensure_importable() -> None:
+    """Use the installed packages if complete, else the source trees under the repo root."""
+    try:
+        import flexarm_bringup.cases  # noqa: F401
+        import flexarm_observer.stability  # noqa: F401
+        import flexarm_plant.integrator  # noqa: F401
+    except ImportError:
+        root = Path(__file__).resolve().parents[1]
+        for pkg in ("flexarm_bringup", "flexarm_observer", "flexarm_plant"):
+            path = str(root / pkg)
+            if path not in sys.path:
+                sys.path.insert(0, path)
+        for name in [
+            m
+            for m in sys.modules
+            if m.split(".")[0] in ("flexarm_plant", "flexarm_observer", "flexarm_bringup")
+        ]:
+            del sys.modules[name]
+
+
+_ensure_importable()
+
+import math  # noqa: E402
+from dataclasses import FrozenInstanceError, replace  # noqa: E402
+from functools import cache  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from scipy.linalg import expm  # noqa: E402
+
+from flexarm_bringup.cases import node_parameters  # noqa: E402
+from flexarm_observer.config import (  # noqa: E402
+    ControllerParameters,
+    LoopVariant,
+    controller_parameters_from,
+)
+from flexarm_observer.controller import (  # noqa: E402
+    MAX_SAMPLE_PERIOD,
+    Controller,
+    ControllerDesign,
+    ControlOutput,
+)
+from flexarm_plant.case import arm_case_from_parameters  # noqa: E402
+from flexarm_plant.dynamics import ArmDynamics  # noqa: E402
+from flexarm_plant.integrator import PlantIntegrator  # noqa: E402
+
+
+@cache
+def _case(name: str):
+    return (
+        arm_case_from_parameters(node_parameters(name, "plant")),
+        controller_parameters_from(node_parameters(name, "observer")),
+    )
+
+
+@cache
+def _design(name: str, variant: str = "standard", nonlinear: bool = True) -> ControllerDesign:
+    arm_case, params = _case(name)
+    params = replace(params, variant=LoopVariant(variant), estimator_nonlinear_coarse=nonlinear)
+    return ControllerDesign.from_case(arm_case, params)
+
+
+# -- parameters --------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ("fig6", "fig7", "fig8", "fig9", "fig10", "fig11", "fig12"))
+def test_parameters_from_every_case_file(name):
+    params = controller_parameters_from(node_parameters(name, "observer"))
+    raw = node_parameters(name, "observer")
+    assert params.observer_elements == raw["observer_elements"] == 4
+    assert params.coarse_gains == tuple(float(x) for x in raw["coarse_gains"])
+    assert params.switch_threshold == pytest.approx(math.radians(raw["switch_threshold_deg"]))
+    assert params.sample_period == raw["sample_period"]
+    assert params.unified is raw["unified"]
+    assert params.variant is LoopVariant.STANDARD
+    with pytest.raises(FrozenInstanceError):
+        params.control_shift = 1.0  # type: ignore[misc]
+
+
+def test_fig6_and_fig10_overrides():
+    p6 = _case("fig6")[1]
+    p10 = _case("fig10")[1]
+    assert p6.coarse_gains == (60.0, 20.0) and p6.control_shift == 25.0
+    assert (
+        p10.coarse_gains == (10.0, 40.0)
+        and p10.control_shift == 10.0
+        and p10.observer_shift == 10.5
+    )
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("observer_elements", 0),
+        ("observer_elements", 2.5),
+        ("coarse_gains", [1.0]),
+        ("coarse_gains", [1.0, -2.0]),
+        ("coarse_gains", "fast"),
+        ("control_shift", -1.0),
+        ("observer_shift", float("nan")),
+        ("control_decay", -0.1),
+        ("switch_threshold_deg", 0.0),
+        ("estimator_nonlinear_coarse", "yes"),
+        ("sample_period", 0),
+        ("unified", 1),
+        ("loop_variant", "sometimes"),
+        ("fine_control", "no"),
+    ],
+)
+def test_bad_parameter_names_its_key(key, value):
+    raw = dict(node_parameters("fig8", "observer"))
+    raw[key] = value
+    with pytest.raises(ValueError, match=key):
+        controller_parameters_from(raw)
+
+
+def test_missing_keys_take_defaults_and_other_keys_are_ignored():
+    assert controller_parameters_from({"length_in": 3.0}) == ControllerParameters()
+    p = controller_parameters_from({"loop_variant": "delay_u", "switch_threshold_deg": 2.0})
+    assert p.variant is LoopVariant.DELAY_U and p.switch_threshold == pytest.approx(
+        math.radians(2.0)
+    )
+
+
+# -- exact discretisation ----------------------------------------------------------------------
+@pytest.mark.parametrize("name", ("fig6", "fig8", "fig10"))
+@pytest.mark.parametrize("dt", (1e-3, 4e-3, 1e-2))
+def test_exact_discretisation_matches_expm_of_augmented(name, dt):
+    design = _design(name)
+    step = design.fine_step(dt)
+    rng = np.random.default_rng(7)
+    for k in (0, 1):
+        m = design.fine_matrix[k]
+        size = m.shape[0]
+        b = (design.B1, design.B2)[k]
+        l_ = design.observer_gain[k]
+        for _ in range(3):
+            alpha = rng.normal(size=size) * 1e-2
+            u, delta = rng.normal(), rng.normal() * 1e-3
+            aug = np.zeros((size + 1, size + 1))
+            aug[:size, :size] = m
+            aug[:size, size] = b * u + l_ * delta
+            expected = (expm(aug * dt) @ np.append(alpha, 1.0))[:size]
+            ours = step.phi[k] @ alpha + step.gamma_u[k] * u + step.gamma_delta[k] * delta
+            assert np.abs(ours - expected).max() <= 1e-12 * max(1.0, np.abs(expected).max())
+
+
+def test_exact_discretisation_matches_control_c2d():
+    control = pytest.importorskip("control")
+    design = _design("fig8")
+    dt = 4e-3
+    step = design.fine_step(dt)
+    for k in (0, 1):
+        m, g = design.fine_matrix[k], design.fine_inputs[k]
+        sys_d = control.c2d(
+            control.ss(m, g, np.eye(m.shape[0]), np.zeros(g.shape)), dt, method="zoh"
+        )
+        np.testing.assert_allclose(
+            step.phi[k], sys_d.A, rtol=1e-10, atol=1e-12 * np.abs(sys_d.A).max()
+        )
+        np.testing.assert_allclose(
+            step.gamma_u[k], sys_d.B[:, 0], rtol=1e-9, atol=1e-11 * np.abs(sys_d.B[:, 0]).max()
+        )
+        np.testing.assert_allclose(
+            step.gamma_delta[k], sys_d.B[:, 1], rtol=1e-9, atol=1e-11 * np.abs(sys_d.B[:, 1]).max()
+        )
+
+
+def test_multi_period_step_is_the_longer_interval():
+    design = _design("fig10")
+    one = design.fine_step(0.01)
+    two = design.fine_step(0.01, repeats=2)
+    direct = design.fine_step(0.02)
+    for k in (0, 1):
+        np.testing.assert_allclose(two.phi[k], direct.phi[k], rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(two.phi[k], one.phi[k] @ one.phi[k], rtol=1e-9, atol=1e-11)
+    rk = design.fine_step(0.01, "rk4", repeats=2)
+    rk1 = design.fine_step(0.01, "rk4")
+    np.testing.assert_allclose(rk.phi[0], rk1.phi[0] @ rk1.phi[0], rtol=1e-12, atol=1e-13)
+
+
+# -- the controller API ------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "bad", (0.0, -1e-3, float("nan"), float("inf"), MAX_SAMPLE_PERIOD * 1.01, True, "1")
+)
+def test_set_sample_period_rejects(bad):
+    controller = Controller(_design("fig10"), 0.01)
+    with pytest.raises(ValueError):
+        controller.set_sample_period(bad)
+    assert controller.sample_period == 0.01  # unchanged
+    with pytest.raises(ValueError):
+        Controller(_design("fig10"), bad)
+
+
+def test_set_sample_period_rediscretises():
+    controller = Controller(_design("fig10"), 0.01)
+    controller.set_sample_period(0.004)
+    assert controller.sample_period == 0.004
+    expected = _design("fig10").fine_step(0.004)
+    np.testing.assert_array_equal(controller._step_for(1)["fine"].phi[0], expected.phi[0])
+
+
+def _closed_loop(controller: Controller, name: str, samples: int):
+    arm_case, _ = _case(name)
+    design = controller.design
+    dyn = ArmDynamics(arm_case.model(), design.equilibrium.slide)
+    integ = PlantIntegrator(dyn, min(controller.sample_period, design.estimator_max_step))
+    z = arm_case.initial_state(dyn)
+    outs, states = [], []
+    for _ in range(samples):
+        states.append(z.copy())
+        out = controller.update(dyn.tip_position(z))
+        outs.append(out)
+        z = integ.advance(
+            z, (out.theta_acceleration, out.phi_acceleration), controller.sample_period
+        )
+    return outs, states, dyn
+
+
+def test_update_coarse_then_fine_and_the_estimator_tracks_the_joints():
+    design = _design("fig8")
+    dt = 0.01
+    controller = Controller(design, dt)
+    assert controller.mode == "coarse" and controller.time == 0.0 and controller.samples == 0
+    outs, states, dyn = _closed_loop(controller, "fig8", 300)
+    assert all(isinstance(o, ControlOutput) for o in outs)
+    switched = [k for k, o in enumerate(outs) if o.switched]
+    assert len(switched) == 1  # once, no switching back
+    k1 = switched[0]
+    assert all(o.mode == "coarse" for o in outs[:k1]) and all(o.mode == "fine" for o in outs[k1:])
+    assert controller.switch_time == pytest.approx(k1 * dt)
+    assert 2.0 < controller.switch_time < 2.6  # PD poles -1.03, -38.97 1/s (equations.md §10)
+    # the switch condition (eq 70) holds on the joints at t_1 and not one sample earlier
+    eq, e = design.equilibrium, design.params.switch_threshold
+    z1, z0 = states[k1], states[k1 - 1]
+    assert abs(z1[0] - eq.theta) <= e and abs(z1[1] - eq.phi) <= e
+    assert abs(z0[0] - eq.theta) > e or abs(z0[1] - eq.phi) > e
+    # coarse law (68)-(69) on theta-hat = theta (kinematic rows are exact for held u)
+    c, d = design.params.coarse_gains
+    for k in (0, 50, k1 - 1):
+        z = states[k]
+        assert outs[k].theta_acceleration == pytest.approx(
+            c * (eq.theta - z[0]) - d * z[2], abs=1e-9
+        )
+        assert outs[k].phi_acceleration == pytest.approx(c * (eq.phi - z[1]) - d * z[3], abs=1e-9)
+        np.testing.assert_allclose(outs[k].delta, design_delta(design, dyn, z), atol=1e-12)
+    assert controller.samples == 300 and controller.time == pytest.approx(3.0)
+    a1, a2 = controller.estimate
+    assert a1.shape == (design.linear.size,) and a2.shape == (design.linear.size,)
+
+
+def design_delta(design, dyn, z):
+    from flexarm_observer.linear_model import measurement_delta
+
+    return measurement_delta(dyn.tip_position(z), design.equilibrium, design.length)
+
+
+def test_fine_sample_is_the_exact_step_and_u_is_minus_c_alpha():
+    design = _design("fig10")
+    dt = 0.01
+    controller = Controller(design, dt)
+    # start inside the threshold: the first sample switches
+    eq = design.equilibrium
+    controller.reset(eq.theta - 0.02, eq.phi + 0.03)
+    arm_case, _ = _case("fig10")
+    dyn = ArmDynamics(arm_case.model(), eq.slide)
+    z = dyn.static_state(eq.theta - 0.02, eq.phi + 0.03)
+    step = design.fine_step(dt)
+    before = controller.estimate
+    out = controller.update(dyn.tip_position(z))
+    assert out.switched and out.mode == "fine" and controller.switch_time == 0.0
+    # alpha-hat at the switch = the n-hat state in linear coordinates
+    u = (-float(design.control_gain[0] @ before[0]), -float(design.control_gain[1] @ before[1]))
+    assert out.theta_acceleration == pytest.approx(u[0], rel=1e-12, abs=1e-12)
+    assert out.phi_acceleration == pytest.approx(u[1], rel=1e-12, abs=1e-12)
+    after = controller.estimate
+    for k in (0, 1):
+        expected = (
+            step.phi[k] @ before[k]
+            + step.gamma_u[k] * u[k]
+            + step.gamma_delta[k] * out.delta[k + 1]
+        )
+        np.testing.assert_allclose(after[k], expected, rtol=1e-13, atol=1e-15)
+    # missed samples: periods = 3 advances the estimator time by 3 dt
+    controller.update(dyn.tip_position(z), periods=3)
+    assert controller.time == pytest.approx(4 * dt) and controller.samples == 2
+
+
+@pytest.mark.parametrize("bad", ([0.0, 1.0], [0.0, 1.0, float("nan")], "tip", [[1.0, 2.0, 3.0]]))
+def test_update_rejects_bad_tip(bad):
+    controller = Controller(_design("fig10"), 0.01)
+    with pytest.raises(ValueError):
+        controller.update(bad)
+    with pytest.raises(ValueError):
+        controller.update([1.0, 2.0, 3.0], periods=0)
+
+
+def test_reset_and_determinism():
+    design = _design("fig8")
+    c1, c2 = Controller(design, 0.005), Controller(design, 0.005)
+    o1, _, _ = _closed_loop(c1, "fig8", 520)
+    o2, _, _ = _closed_loop(c2, "fig8", 520)
+    assert [(o.theta_acceleration, o.phi_acceleration, o.mode) for o in o1] == [
+        (o.theta_acceleration, o.phi_acceleration, o.mode) for o in o2
+    ]
+    c1.reset(0.0, math.pi / 2)
+    assert c1.mode == "coarse" and c1.samples == 0 and c1.time == 0.0 and c1.switch_time is None
+    o3, _, _ = _closed_loop(c1, "fig8", 520)
+    assert [o.theta_acceleration for o in o3] == [o.theta_acceleration for o in o1]
+    with pytest.raises(ValueError):
+        c1.reset(0.0, 1.0, deflection="bent")
+
+
+def test_linear_coarse_estimator_option():
+    design = _design("fig10", nonlinear=False)
+    controller = Controller(design, 0.01)
+    outs, states, _ = _closed_loop(controller, "fig10", 200)
+    # the rigid rows are still exact: coarse u is the PD law on the true joints
+    eq = design.equilibrium
+    c, d = design.params.coarse_gains
+    z = states[150]
+    assert outs[150].theta_acceleration == pytest.approx(c * (eq.theta - z[0]) - d * z[2], abs=1e-9)
+
+
+def test_delay_variants_shift_u_by_one_sample():
+    standard = Controller(_design("fig8"), 0.005)
+    delayed = Controller(_design("fig8", "delay_u"), 0.005)
+    tip = [6.0, 0.5, -1.5]
+    a = [standard.update(tip) for _ in range(4)]
+    b = [delayed.update(tip) for _ in range(4)]
+    assert (b[0].theta_acceleration, b[0].phi_acceleration) == (0.0, 0.0)
+    for k in range(1, 4):  # same estimator (it uses its own u_k), output delayed by one sample
+        assert b[k].theta_acceleration == a[k - 1].theta_acceleration
+        assert b[k].phi_acceleration == a[k - 1].phi_acceleration
+
+
+def test_coarse_only_never_switches():
+    arm_case, params = _case("fig10")
+    assert controller_parameters_from({"fine_control": False}).fine_control is False
+    design = ControllerDesign.from_case(arm_case, replace(params, fine_control=False))
+    controller = Controller(design, 0.01)
+    eq = design.equilibrium
+    controller.reset(eq.theta, eq.phi)  # exactly at the target: (70) holds, but no fine control
+    for _ in range(5):
+        out = controller.update(arm_case.target.cartesian)
+        assert out.mode == "coarse" and not out.switched
+    assert controller.switch_time is None
