@@ -47,6 +47,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # e.g. piped into `head`
+        sys.stderr.close()
+        return 141
     except (ValueError, FileNotFoundError) as error:
         print(f"flexarm {args.command}: error: {error}", file=sys.stderr)
         return 2

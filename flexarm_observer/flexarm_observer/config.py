@@ -34,6 +34,11 @@ class LoopVariant(str, Enum):
         instead of exactly.
     ``RK4_ALL``
         one RK4 step per ``dt`` in both stages (coarse: the nonlinear n-hat model).
+    ``ESTIMATOR_CLOSED``
+        the plant gets ``u_k`` held, but the fine-stage estimator integrates eq (83),
+        ``(A - B C - L H) alpha-hat + L delta_k``, over the interval: its own ``u = -C alpha-hat``
+        acts continuously inside the estimator while only ``delta`` is held. A plausible reading
+        of the paper's "unified" equations (82)-(83) combined with its held ``delta`` (87).
     """
 
     STANDARD = "standard"
@@ -42,6 +47,7 @@ class LoopVariant(str, Enum):
     COARSE_UNHELD = "coarse_unheld"
     RK4_FINE = "rk4_fine"
     RK4_ALL = "rk4_all"
+    ESTIMATOR_CLOSED = "estimator_closed"
 
 
 @dataclass(frozen=True)

@@ -279,6 +279,11 @@ class ControllerDesign:
                 phi, gamma = _repeat(
                     *rk4_step(self.fine_matrix[k], self.fine_inputs[k], h), repeats
                 )
+            elif method == "closed":  # eq (83) inside the interval, only delta held
+                closed = self.fine_matrix[k] - np.outer(self.fine_inputs[k][:, 0],
+                                                        self.control_gain[k])
+                phi, gamma = exact_step(closed, self.fine_inputs[k], h * repeats)
+                gamma = np.column_stack((np.zeros(len(phi)), gamma[:, 1]))
             else:
                 raise ValueError(f"unknown discretisation {method!r}")
             phis.append(phi)
@@ -387,7 +392,10 @@ class Controller:
     def _discretise(self, dt: float, periods: int) -> dict:
         d = self._design
         rk4_fine = self.variant in (LoopVariant.RK4_FINE, LoopVariant.RK4_ALL)
-        out = {"fine": d.fine_step(dt, "rk4" if rk4_fine else "exact", periods)}
+        method = "rk4" if rk4_fine else "exact"
+        if self.variant == LoopVariant.ESTIMATOR_CLOSED:
+            method = "closed"
+        out = {"fine": d.fine_step(dt, method, periods)}
         if not d.params.estimator_nonlinear_coarse:
             lin = d.linear
             a = (lin.A1, lin.A2)

@@ -77,9 +77,13 @@ def loop_matrix(
     m, g = design.fine_matrix[channel], design.fine_inputs[channel]
     if variant in (LoopVariant.RK4_FINE, LoopVariant.RK4_ALL):
         phi_o, gam = rk4_step(m, g, dt)
+        gu, gd = gam[:, 0], gam[:, 1]
+    elif variant == LoopVariant.ESTIMATOR_CLOSED:
+        step = design.fine_step(dt, "closed")
+        phi_o, gu, gd = step.phi[channel], step.gamma_u[channel], step.gamma_delta[channel]
     else:
         phi_o, gam = exact_step(m, g, dt)
-    gu, gd = gam[:, 0], gam[:, 1]
+        gu, gd = gam[:, 0], gam[:, 1]
     npl, ne = len(b), len(c)
     if variant == LoopVariant.DELAY_U:
         # x = [alpha, alpha-hat, v = u_{k-1}]
