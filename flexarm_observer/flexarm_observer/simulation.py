@@ -280,6 +280,68 @@ def settling_time(
     return ts
 
 
+def summarize_series(
+    case: str,
+    t,
+    theta,
+    phi,
+    theta_dot,
+    phi_dot,
+    theta_tip,
+    phi_tip,
+    tip,
+    *,
+    sample_period: float | None,
+    switch_time_s: float | None,
+    diverged: bool,
+    samples: int,
+    wall_time_s: float,
+    target=None,
+) -> dict[str, Any]:
+    """The summary of one run from its time series: the one definition used everywhere.
+
+    ``flexarm simulate``, the DDS runner and ``flexarm analyze`` (on a bag) all call this, so
+    converged / settling time / final tip error mean the same thing for each. Series are
+    ``(K,)`` arrays (SI, rad), ``tip`` is ``(K, 3)`` (m). ``target`` is the
+    :class:`~flexarm_plant.equilibrium.Target`; default: the one of case file ``case``.
+    Returns exactly the fields of :meth:`SimulationResult.summary_dict`.
+    """
+    if target is None:
+        arm_case, _ = load_case(case)
+        target = arm_case.target
+    t = np.asarray(t, dtype=float)
+    tip = np.asarray(tip, dtype=float).reshape(-1, 3)
+    goal = np.asarray(target.cartesian, dtype=float)
+    angles = (float(target.theta), float(target.phi))
+    ts = None
+    if not diverged and len(t) > 1:
+        ts = settling_time(t, np.asarray(theta_tip, float), np.asarray(phi_tip, float), angles)
+    tip_end = tip[-1] if len(tip) else np.full(3, math.nan)
+
+    def last(values) -> float | None:
+        values = np.asarray(values, dtype=float)
+        return _finite_or_none(values[-1]) if len(values) else None
+
+    return {
+        "case": case,
+        "sample_period_s": None if sample_period is None else float(sample_period),
+        "converged": ts is not None,
+        "diverged": bool(diverged),
+        "settling_time_s": ts,
+        "switch_time_s": None if switch_time_s is None else float(switch_time_s),
+        "final_tip_error_m": _finite_or_none(float(np.linalg.norm(tip_end - goal))),
+        "final_state": {
+            "theta": last(theta),
+            "phi": last(phi),
+            "theta_dot": last(theta_dot),
+            "phi_dot": last(phi_dot),
+            "tip": [_finite_or_none(x) for x in tip_end],
+        },
+        "samples": int(samples),
+        "wall_time_s": float(wall_time_s),
+    }
+
+
 def divergence(
     z: np.ndarray, layout_n: int, length: float, targets: tuple[float, float]
 ) -> str | None:
@@ -454,19 +516,13 @@ def simulate(
         tip_angles = np.array(
             [dynamics.tip_angles(z) if np.all(np.isfinite(z)) else (math.nan, math.nan) for z in zs]
         )
-    target = np.asarray(arm_case.target.cartesian)
     target_angles = (float(arm_case.target.theta), float(arm_case.target.phi))
     diverged = reason is not None
-    ts = None if diverged else settling_time(t, tip_angles[:, 0], tip_angles[:, 1], target_angles)
-    z_end = zs[-1]
-    tip_end = tips[-1]
-    final_state = {
-        "theta": _finite_or_none(z_end[0]),
-        "phi": _finite_or_none(z_end[1]),
-        "theta_dot": _finite_or_none(z_end[2]),
-        "phi_dot": _finite_or_none(z_end[3]),
-        "tip": [_finite_or_none(x) for x in tip_end],
-    }
+    summary = summarize_series(
+        name, t, zs[:, 0], zs[:, 1], zs[:, 2], zs[:, 3], tip_angles[:, 0], tip_angles[:, 1],
+        tips, sample_period=dt_out, switch_time_s=switch, diverged=diverged, samples=samples,
+        wall_time_s=wall, target=arm_case.target,
+    )
     return SimulationResult(
         case=name,
         sample_period=dt_out,
@@ -481,16 +537,16 @@ def simulate(
         tip=tips,
         mode=modes,
         u=us,
-        target=target,
+        target=np.asarray(arm_case.target.cartesian),
         target_angles=target_angles,
         joint_targets=targets,
-        converged=ts is not None,
+        converged=summary["converged"],
         diverged=diverged,
         divergence_reason=reason,
-        settling_time_s=ts,
+        settling_time_s=summary["settling_time_s"],
         switch_time_s=switch,
-        final_tip_error_m=float(np.linalg.norm(tip_end - target)),
-        final_state=final_state,
+        final_tip_error_m=float(np.linalg.norm(tips[-1] - arm_case.target.cartesian)),
+        final_state=summary["final_state"],
         samples=int(samples),
         wall_time_s=float(wall),
         startup_time_s=float(startup),

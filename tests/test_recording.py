@@ -1,0 +1,431 @@
+"""The recorder (``recorder`` executable, :class:`flexarm_bringup.recording.BagRecorder`).
+
+Integration tests: a recorder process records the four flexarm_interfaces topics from a real
+publisher process (tests/_recording_peer.py) at 1 kHz; every message must be in the bag
+(sequence numbers compared), the bag must be a well-formed rosbag2 bag (MCAP checked with the
+``mcap`` library, sqlite3 with ``sqlite3``; both read back and decoded with rosbags), and a
+SIGINT or SIGTERM must leave a closed bag holding every message received before the signal.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import sqlite3
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from flexarm_bringup.bag_types import find_interface_file
+
+HERE = Path(__file__).resolve().parent
+PEER = HERE / "_recording_peer.py"
+TOPICS = ("/tip_measurement", "/joint_command", "/plant_state", "/observer_state")
+TYPES = {
+    "/tip_measurement": "flexarm_interfaces/msg/TipMeasurement",
+    "/joint_command": "flexarm_interfaces/msg/JointCommand",
+    "/plant_state": "flexarm_interfaces/msg/PlantState",
+    "/observer_state": "flexarm_interfaces/msg/ObserverState",
+}
+
+
+def recorder_argv() -> tuple[list[str], bool]:
+    """(argv, python): the installed ``recorder`` executable, else ``python -m``."""
+    path = shutil.which("recorder")
+    if path:
+        return [path], False
+    return ["-m", "flexarm_bringup.recorder"], True
+
+
+def start_recorder(spawn, bag: Path, *extra: str):
+    argv, python = recorder_argv()
+    ready = bag.parent / f"{bag.name}.ready.json"
+    report = bag.parent / f"{bag.name}.report.json"
+    child = spawn([*argv, "--output", str(bag), "--ready-file", str(ready),
+                   "--report", str(report), *extra], python=python, name="recorder")
+    return child, ready, report
+
+
+def wait_for(predicate, timeout: float, what: str, child=None) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        if child is not None and child.poll() is not None:
+            pytest.fail(f"{what}: process exited with {child.poll()}:\n{child.output()}")
+        time.sleep(0.05)
+    pytest.fail(f"timed out waiting for {what}" + (f":\n{child.output()}" if child else ""))
+
+
+def read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def bag_sequences(bag: Path) -> dict[str, list[int]]:
+    """Every message of the bag decoded with rosbags: {topic: [sequence, ...]} (and all others)."""
+    from rosbags.highlevel import AnyReader
+
+    out: dict[str, list[int]] = {}
+    with AnyReader([bag]) as reader:
+        for connection, _stamp, raw in reader.messages():
+            msg = reader.deserialize(raw, connection.msgtype)
+            out.setdefault(connection.topic, []).append(
+                int(msg.sequence) if hasattr(msg, "sequence") else -1)
+    return out
+
+
+def check_mcap(path: Path, expected_counts: dict[str, int]) -> None:
+    from mcap.reader import make_reader
+
+    with path.open("rb") as handle:
+        reader = make_reader(handle)
+        header = reader.get_header()
+        assert header.profile == "ros2"
+        summary = reader.get_summary()
+        assert summary is not None, "MCAP without a summary section (not closed?)"
+        schemas = {s.id: s for s in summary.schemas.values()}
+        for schema in schemas.values():
+            assert schema.encoding == "ros2msg"
+            assert schema.data, f"empty message definition for {schema.name}"
+        channels = {c.topic: c for c in summary.channels.values()}
+        for topic, msgtype in TYPES.items():
+            channel = channels[topic]
+            assert channel.message_encoding == "cdr"
+            assert schemas[channel.schema_id].name == msgtype
+            profiles = yaml.safe_load(channel.metadata["offered_qos_profiles"])
+            assert isinstance(profiles, list) and profiles
+            assert profiles[0]["reliability"] in ("reliable", "best_effort")
+        counts = summary.statistics.channel_message_counts
+        for topic, count in expected_counts.items():
+            assert counts[channels[topic].id] == count
+        metadata = [m.name for m in reader.iter_metadata()]
+        assert "rosbag2" in metadata
+        # every message record is readable by the mcap library too
+        seen = sum(1 for _ in reader.iter_messages())
+        assert seen == summary.statistics.message_count
+
+
+def check_sqlite3(path: Path, expected_counts: dict[str, int]) -> None:
+    connection = sqlite3.connect(path)
+    try:
+        tables = {row[0] for row in connection.execute(
+            "SELECT name FROM sqlite_master WHERE type='table'")}
+        assert {"topics", "messages", "metadata", "message_definitions"} <= tables
+        topics = {name: (tid, ty, fmt, qos) for tid, name, ty, fmt, qos in connection.execute(
+            "SELECT id, name, type, serialization_format, offered_qos_profiles FROM topics")}
+        for topic, msgtype in TYPES.items():
+            tid, ty, fmt, qos = topics[topic]
+            assert ty == msgtype and fmt == "cdr"
+            assert yaml.safe_load(qos)
+            (count,) = connection.execute(
+                "SELECT COUNT(*) FROM messages WHERE topic_id = ?", (tid,)).fetchone()
+            assert count == expected_counts[topic]
+        definitions = dict(connection.execute(
+            "SELECT topic_type, encoding FROM message_definitions"))
+        for msgtype in TYPES.values():
+            assert definitions[msgtype] == "ros2msg"
+    finally:
+        connection.close()
+
+
+def check_metadata(bag: Path, storage: str, expected_counts: dict[str, int]) -> None:
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["version"] == 9
+    # rosbag2 reads custom_data as a map: never null
+    assert isinstance(meta["custom_data"], dict) and meta["custom_data"]
+    assert meta["storage_identifier"] == storage
+    files = meta["relative_file_paths"]
+    assert len(files) == 1 and (bag / files[0]).is_file()
+    by_topic = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
+    for topic, count in expected_counts.items():
+        entry = by_topic[topic]
+        assert entry["message_count"] == count
+        assert entry["topic_metadata"]["type"] == TYPES[topic]
+        assert entry["topic_metadata"]["type_description_hash"].startswith("RIHS01_")
+        assert entry["topic_metadata"]["offered_qos_profiles"]
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize(
+    ("storage", "qos"), [("mcap", "best_effort"), ("sqlite3", "reliable")])
+def test_recorder_records_every_message(spawn, tmp_path, storage, qos):
+    """1 kHz x 4 topics for 3 s from another process: every sequence number is in the bag."""
+    bag = tmp_path / "bag"
+    recorder, ready, report_file = start_recorder(
+        spawn, bag, "--storage", storage, "--topics", *TOPICS, "/parameter_events", "/rosout")
+    out = tmp_path / "published.json"
+    peer = spawn([str(PEER), "--rate", "1000", "--duration", "3", "--qos", qos,
+                  "--out", str(out), "--lifetime", "60"], name="peer")
+    assert peer.wait(timeout=60) == 0, peer.output()
+    published = read_json(out)["published"]
+    assert all(n >= 2500 for n in published.values()), published  # the peer kept ~1 kHz
+    time.sleep(0.5)
+    assert recorder.stop() == 0, recorder.output()
+
+    report = read_json(report_file)
+    assert report is not None, recorder.output()
+    sequences = bag_sequences(bag)
+    for topic in TOPICS:
+        assert sorted(sequences[topic]) == list(range(published[topic])), topic
+        assert report["topics"][topic]["recorded"] == published[topic]
+        assert report["topics"][topic]["first_sequence"] == 0
+        assert report["topics"][topic]["last_sequence"] == published[topic] - 1
+        assert report["topics"][topic]["reliability"] == qos.upper()
+    counts = {t: published[t] for t in TOPICS}
+    check_metadata(bag, storage, counts)
+    if storage == "mcap":
+        check_mcap(bag / "bag.mcap", counts)
+    else:
+        check_sqlite3(bag / "bag.db3", counts)
+    # the stored type hashes are those rosidl generated for the installed interfaces (what
+    # rclpy announces on the graph and ros2 bag checks)
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    hashes = {t["topic_metadata"]["name"]: t["topic_metadata"]["type_description_hash"]
+              for t in meta["topics_with_message_count"]}
+    for topic, msgtype in TYPES.items():
+        description = json.loads(find_interface_file(msgtype).with_suffix(".json").read_text())
+        assert hashes[topic] == description["type_hashes"][0]["hash_string"], topic
+    assert "Traceback" not in recorder.output()
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_leaves_a_complete_bag(spawn, tmp_path, signum):
+    """Signal the recorder mid-stream: the bag opens and holds every message received."""
+    bag = tmp_path / "bag"
+    recorder, ready, report_file = start_recorder(
+        spawn, bag, "--topics", *TOPICS,
+        # subscribed at once (known types), so the peer can start right away
+        "--qos", *(f"{t}=best_effort" for t in TOPICS))
+    wait_for(lambda: (read_json(ready) or {}).get("subscribed") == list(TOPICS), 30,
+             "the recorder's subscriptions", recorder)
+    out = tmp_path / "published.json"
+    peer = spawn([str(PEER), "--rate", "1000", "--duration", "30", "--out", str(out),
+                  "--progress-every", "50", "--lifetime", "60"], name="peer")
+    wait_for(lambda: min((read_json(out) or {}).get("published", {"x": 0}).values()) >= 1500,
+             30, "1.5 s of publishing", peer)
+    recorder.proc.send_signal(signum)
+    assert recorder.wait(timeout=20) == 0, recorder.output()
+    at_signal = read_json(out)["published"]
+    assert peer.poll() is None, "the peer must still be publishing when the recorder stops"
+    peer.stop()
+
+    report = read_json(report_file)
+    assert report is not None and report["closed"], recorder.output()
+    assert (bag / "metadata.yaml").is_file()
+    sequences = bag_sequences(bag)
+    for topic in TOPICS:
+        got = sorted(sequences[topic])
+        n = report["topics"][topic]["recorded"]
+        # every message received before the signal is in the bag, in order, nothing missing
+        assert len(got) == n > 1000
+        assert got == list(range(n)), topic
+        assert n <= at_signal[topic] + 100  # and the recording stopped at the signal
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["message_count"] == report["total_recorded"]
+    check_mcap(bag / "bag.mcap", {t: report["topics"][t]["recorded"] for t in TOPICS})
+    assert "Traceback" not in recorder.output()
+
+
+def test_recorder_refuses_an_existing_bag_directory(tmp_path, ros_env):
+    import subprocess
+
+    argv, python = recorder_argv()
+    existing = tmp_path / "bag"
+    existing.mkdir()
+    proc = subprocess.run([*([sys.executable] if python else []), *argv, "--output",
+                           str(existing)], env=ros_env, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2
+    assert "exists already" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_qos_override_parsing():
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    from flexarm_bringup.recording import RecorderError, apply_override, parse_qos_override
+
+    override = parse_qos_override("reliable,transient_local,depth=50")
+    qos = apply_override(QoSProfile(depth=10), override)
+    assert qos.reliability == ReliabilityPolicy.RELIABLE
+    assert qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert qos.depth == 50
+    assert parse_qos_override({"reliability": "best_effort"}) == {
+        "reliability": ReliabilityPolicy.BEST_EFFORT}
+    with pytest.raises(RecorderError):
+        parse_qos_override("sometimes")
+
+
+def test_adapted_qos_follows_the_publishers():
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    from flexarm_bringup.recording import adapted_qos, to_bag_qos
+
+    reliable = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    best_effort = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+    assert adapted_qos([reliable]).reliability == ReliabilityPolicy.RELIABLE
+    assert adapted_qos([reliable]).durability == DurabilityPolicy.TRANSIENT_LOCAL
+    mixed = adapted_qos([reliable, best_effort], depth=123)
+    assert mixed.reliability == ReliabilityPolicy.BEST_EFFORT
+    assert mixed.durability == DurabilityPolicy.VOLATILE
+    assert mixed.depth == 123
+    stored = to_bag_qos(reliable)
+    assert stored.reliability.name == "RELIABLE" and stored.durability.name == "TRANSIENT_LOCAL"
+
+
+# -- through the runner: flexarm run --record ---------------------------------------------------
+
+
+def flexarm_argv() -> list[str]:
+    path = shutil.which("flexarm")
+    return [path] if path else [sys.executable, "-m", "flexarm_bringup.cli"]
+
+
+def processes_of(work_dir: Path) -> list[int]:
+    """PIDs of the processes a run started (their command lines name its own work dir)."""
+    import os
+
+    pids = []
+    needle = str(work_dir) + "/"
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if needle in cmdline or cmdline.rstrip().endswith(str(work_dir)):
+            pids.append(int(entry.name))
+    return pids
+
+
+def stop_leftovers(work_dir: Path) -> list[int]:
+    import os
+
+    left = processes_of(work_dir)
+    for sig in (signal.SIGINT, signal.SIGKILL):
+        pids = processes_of(work_dir)
+        if not pids:
+            break
+        for pid in pids:
+            try:
+                os.kill(pid, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + 5.0
+        while processes_of(work_dir) and time.monotonic() < deadline:
+            time.sleep(0.1)
+    return left
+
+
+def count_bag(bag: Path) -> tuple[dict[str, int], dict[str, list[int]]]:
+    sequences = bag_sequences(bag)
+    return {t: len(v) for t, v in sequences.items()}, sequences
+
+
+SOAK_S = float(__import__("os").environ.get("FLEXARM_RECORD_SOAK_S", "60"))
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_realtime_run_records_every_control_message(tmp_path, ros_env):
+    """``flexarm run`` realtime at Δt = 1 ms for 60 s with --record: 0 control messages lost."""
+    pytest.importorskip("flexarm_bringup.graph")
+    bag, work = tmp_path / "bag", tmp_path / "work"
+    try:
+        run = subprocess_run([*flexarm_argv(), "run", "--case", "fig8", "--dt", "0.001",
+                              "--mode", "realtime", "--duration", f"{SOAK_S:g}", "--record",
+                              str(bag), "--work-dir", str(work), "--json"], ros_env,
+                             timeout=SOAK_S * 3 + 120)
+    finally:
+        stop_leftovers(work)
+    assert run.returncode == 0, run.stderr[-3000:]
+    result = json.loads(run.stdout)
+    nodes = result["nodes"]
+    published = {"/tip_measurement": nodes["plant"]["measurements"],
+                 "/joint_command": nodes["observer"]["samples"]}
+    report = nodes["recorder"]
+    counts, sequences = count_bag(bag)
+    for topic, n in published.items():
+        assert report["topics"][topic]["recorded"] == n, (topic, report["topics"][topic], n)
+        assert sorted(sequences[topic]) == list(range(n)), topic
+        assert counts[topic] == n
+    plant_time = nodes["plant"]["plant_time_s"]
+    if plant_time < SOAK_S - 1.0:
+        import warnings
+
+        warnings.warn(f"the realtime run stopped at plant time {plant_time:.2f} s of {SOAK_S:g} s "
+                      f"(diverged: {result['diverged']}); every message published until then "
+                      "was recorded", stacklevel=1)
+    print(f"\nrealtime 1 ms: plant time {plant_time:.3f} s, diverged {result['diverged']}, "
+          f"published {published}, recorder cpu {report['cpu_s']:.2f} s in "
+          f"{report['duration_s']:.1f} s")
+
+
+def subprocess_run(argv, env, timeout):
+    import subprocess
+
+    return subprocess.run(argv, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_on_flexarm_run_leaves_a_complete_bag(tmp_path, ros_env, signum):
+    import subprocess
+
+    pytest.importorskip("flexarm_bringup.graph")
+    bag, work = tmp_path / "bag", tmp_path / "work"
+    log = open(tmp_path / "run.log", "wb")  # noqa: SIM115 - closed below
+    proc = subprocess.Popen(
+        [*flexarm_argv(), "run", "--case", "fig8", "--dt", "0.004", "--mode", "realtime",
+         "--duration", "60", "--record", str(bag), "--work-dir", str(work), "--json"],
+        env=ros_env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        ready = work / "recorder-ready.json"
+        wait_for(lambda: "/plant_state" in (read_json(ready) or {}).get("subscribed", []), 60,
+                 "the run's recorder")
+        time.sleep(5.0)
+        proc.send_signal(signum)
+        rc = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        left = stop_leftovers(work)
+        log.close()
+    output = (tmp_path / "run.log").read_text(errors="replace")
+    assert not left, f"processes left running after {signum.name}: {left}\n{output[-2000:]}"
+    assert rc in (0, 1, 130), output[-3000:]
+    assert (bag / "metadata.yaml").is_file(), output[-3000:]
+    report = read_json(work / "recorder-report.json")
+    counts, sequences = count_bag(bag)
+    for topic in TOPICS:
+        assert counts[topic] == report["topics"][topic]["recorded"], topic
+        assert counts[topic] > 0, topic
+    for topic in ("/plant_state", "/observer_state"):  # reliable: nothing missing in between
+        got = sorted(sequences[topic])
+        assert got == list(range(got[0], got[0] + len(got))), topic
+
+
+def test_leftover_finder_finds_a_runs_processes(tmp_path):
+    """The clean-up of the runner tests finds (and stops) what names the run's work dir."""
+    import subprocess
+
+    work = tmp_path / "work"
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)",
+                              str(work / "overrides.yaml")])
+    try:
+        wait_for(lambda: child.pid in processes_of(work), 10, "the child in /proc")
+        assert stop_leftovers(work) == [child.pid]
+        assert child.wait(timeout=10) != 0
+    finally:
+        if child.poll() is None:
+            child.kill()
