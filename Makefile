@@ -69,9 +69,13 @@ lint: setup
 test: setup
 	$(IN_ENV) rc=0; ruff check . || rc=$$?; python -m pytest $(PYTEST_ARGS) || rc=$$?; exit $$rc
 
-# --- run: the demo. ONE line; the lead replaces it when the CLI grows. ---
+# --- run: the demo: the Fig 8 arm over DDS in realtime at a stable dt (4 ms), recorded. ---
+# Plant and observer are separate processes on a free ROS domain (LOCALHOST discovery); the
+# runner shows a live progress line, then prints the summary, the bag and the plot.
 run: setup
-	$(IN_ENV) flexarm cases && flexarm equilibrium --case fig8
+	mkdir -p $(ROOT)/out
+	$(IN_ENV) flexarm run --case fig8 --dt 0.004 --mode realtime --duration 10 --priority 20 \
+	  --record out/fig8-realtime-$$(date +%Y%m%d-%H%M%S) --plot out/fig8-realtime.png
 
 clean:
 	rm -rf $(ROOT)/build $(ROOT)/install $(ROOT)/log $(ROOT)/.pytest_cache $(ROOT)/.ruff_cache

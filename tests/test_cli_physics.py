@@ -12,6 +12,7 @@ import pytest
 from flexarm_bringup.cases import node_parameters
 from flexarm_plant.case import arm_case_from_parameters
 
+
 def run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     flexarm = shutil.which("flexarm")
     assert flexarm, "flexarm is not on PATH: run the suite through env.sh (make test)"

@@ -39,7 +39,7 @@ from scipy.optimize import brentq
 from flexarm_plant.case import ArmCase
 from flexarm_plant.dynamics import ArmDynamics, rotation
 from flexarm_plant.equilibrium import Equilibrium
-from flexarm_plant.integrator import ExponentialRK4, PlantIntegrator
+from flexarm_plant.integrator import ExponentialRK4, PlantIntegrator, accuracy_step
 from flexarm_plant.model import ArmModel
 
 from .config import ControllerParameters, LoopVariant
@@ -52,22 +52,6 @@ MAX_SAMPLE_PERIOD = 0.1
 
 COARSE = "coarse"
 FINE = "fine"
-
-
-def accuracy_step(model: ArmModel) -> float:
-    """Per-arm accuracy step (s) of the ETDRK4 integration of the plant and the coarse estimator.
-
-    The stiff linear part is exact in ETDRK4; the step is set by the forcing. Measured against
-    DOP853 (rtol 1e-11) with the closed loop: position errors <= 1e-6 m with 2.5 ms for the
-    stiffest arm (Fig 6, top mode 36,000 rad/s), 5 ms for Figs 7-9 and 10 ms for Fig 10
-    (top mode 740 rad/s). The rule uses the top natural frequency of the model.
-    """
-    top = float(np.max(model.natural_frequencies))
-    if top > 1.0e4:
-        return 2.5e-3
-    if top > 1.0e3:
-        return 5.0e-3
-    return 10.0e-3
 
 
 def unified_step(model: ArmModel) -> float:

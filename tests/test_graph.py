@@ -1,0 +1,369 @@
+"""The node graph end to end: ``flexarm run`` and ``flexarm param`` with real processes over DDS.
+
+Fast unit tests first (no DDS), then integration tests (each on its own ROS_DOMAIN_ID), then
+the slow realtime ones (``-m slow``). The realtime runs ask for SCHED_FIFO when running as root:
+the controller does not tolerate the timing noise of a loaded 2-core machine otherwise. Even
+so this VM stalls every process now and then for several ms (a FIFO-priority 1 kHz sleep loop
+in plain Python: about 7 gaps > 3 ms in 10 s, the longest ~8 ms); a stall longer than the
+plant's actuation delay makes late commands, which delay the settling. So the realtime tests
+that compare settling times are retried (``flaky``): what they check is true on most runs,
+not on every one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import types
+
+import pytest
+
+from conftest import REPO_ROOT
+
+CLI = [sys.executable, "-m", "flexarm_bringup.cli"]
+PRIORITY = ["--priority", "20"] if os.geteuid() == 0 else []
+
+
+def _cli(args, env, timeout=60.0):
+    return subprocess.run([*CLI, *args], env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def _run_json(child) -> dict:
+    out = child.output()
+    start = out.index("{\n")
+    return json.loads(out[start:out.rindex("}") + 1])
+
+
+# -- unit ----------------------------------------------------------------------------------------
+def test_overrides_match_what_the_nodes_get():
+    from flexarm_bringup.graph import GraphConfig
+
+    config = GraphConfig(case="fig8", mode="lockstep", sample_period=0.004, duration=2.5,
+                         min_state_subscribers=1, record="/tmp/x")
+    sections = config.overrides()
+    assert sections["/**/plant"]["ros__parameters"] == {
+        "timing_mode": "lockstep", "stop_time": 2.5, "min_state_subscribers": 2}
+    assert sections["/**/observer"]["ros__parameters"] == {
+        "timing_mode": "lockstep", "use_sim_time": True, "sample_period": 0.004}
+    realtime = GraphConfig(case="fig8").node_overrides()
+    assert realtime == {"plant": {"timing_mode": "realtime"},
+                        "observer": {"timing_mode": "realtime", "use_sim_time": False}}
+
+
+def test_environment_is_kept_whole_and_local(monkeypatch):
+    from flexarm_bringup.graph import graph_environment
+
+    base = {"PATH": "/bin", "LD_LIBRARY_PATH": "/x", "ROS_DOMAIN_ID": "17"}
+    env, domain, picked = graph_environment(base=base)
+    assert (domain, picked) == (17, False)
+    assert env["LD_LIBRARY_PATH"] == "/x" and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    env, domain, picked = graph_environment(
+        base={"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "ROS_DOMAIN_ID": "3"})
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"  # the user's choice is kept
+    env, domain, picked = graph_environment(base={})
+    assert picked and 1 <= domain <= 101 and env["ROS_DOMAIN_ID"] == str(domain)
+    env, domain, picked = graph_environment(domain_id=5, base={"ROS_DOMAIN_ID": "9"})
+    assert (domain, picked) == (5, False)
+
+
+def test_domain_in_use_sees_a_held_discovery_port():
+    from flexarm_bringup.graph import _domain_ports, domain_in_use
+
+    for domain in range(101, 60, -1):
+        if not domain_in_use(domain):
+            break
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("0.0.0.0", _domain_ports(domain)[1]))
+        assert domain_in_use(domain)
+
+
+def test_param_values_parse_like_ros2_param():
+    from rcl_interfaces.msg import ParameterType
+
+    from flexarm_bringup.commands.param import _coerce, parse_value
+
+    assert parse_value("0.004") == 0.004
+    assert parse_value("4") == 4 and _coerce(4, ParameterType.PARAMETER_DOUBLE) == 4.0
+    assert parse_value("true") is True
+    assert parse_value("[1.0, 2.5]") == [1.0, 2.5]
+    assert parse_value("lockstep") == "lockstep"
+    value = _coerce(parse_value("nan"), ParameterType.PARAMETER_DOUBLE)
+    assert value != value  # NaN
+
+
+def test_launch_file_mirrors_the_runner(monkeypatch):
+    """Run generate_launch_description with stand-ins for launch/launch_ros (not installed here)."""
+    created = {}
+
+    class LaunchConfiguration:
+        def __init__(self, name):
+            self.name = name
+
+        def perform(self, context):
+            return context[self.name]
+
+    class Node:
+        def __init__(self, **kwargs):
+            created[kwargs["name"]] = kwargs
+
+    def fake(name, **attrs):
+        module = types.ModuleType(name)
+        module.__dict__.update(attrs)
+        monkeypatch.setitem(sys.modules, name, module)
+
+    fake("launch", LaunchDescription=lambda entities: entities)
+    fake("launch.actions", DeclareLaunchArgument=lambda name, **kw: ("arg", name, kw),
+         OpaqueFunction=lambda function: ("opaque", function))
+    fake("launch.substitutions", LaunchConfiguration=LaunchConfiguration)
+    fake("launch_ros", )
+    fake("launch_ros.actions", Node=Node)
+    path = REPO_ROOT / "flexarm_bringup" / "launch" / "flexarm.launch.py"
+    namespace: dict = {"__name__": "flexarm_launch"}
+    exec(compile(path.read_text(), str(path), "exec"), namespace)
+    entities = namespace["generate_launch_description"]()
+    args = {e[1]: e[2]["default_value"] for e in entities if e[0] == "arg"}
+    assert args == {"case": "fig8", "sample_period": "", "mode": "realtime", "duration": "0",
+                    "params_file": ""}
+    opaque = next(e[1] for e in entities if e[0] == "opaque")
+    opaque({"case": "fig8", "mode": "realtime", "sample_period": "0.004", "duration": "0",
+            "params_file": ""})
+
+    from flexarm_bringup.graph import GraphConfig
+
+    expected = GraphConfig(case="fig8", mode="realtime", sample_period=0.004).node_overrides()
+    for name, package in (("plant", "flexarm_plant"), ("observer", "flexarm_observer")):
+        node = created[name]
+        assert (node["package"], node["executable"]) == (package, name)
+        params_file, overrides = node["parameters"]
+        assert params_file.endswith(os.path.join("flexarm_bringup", "config", "fig8.yaml"))
+        assert overrides == expected[name]
+
+
+# -- integration ---------------------------------------------------------------------------------
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_lockstep_run_equals_simulate(spawn, ros_env, tmp_path):
+    from flexarm_observer.simulation import simulate
+
+    dt, duration = 0.004, 2.5
+    bag = tmp_path / "bag"
+    child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", str(dt), "--mode", "lockstep",
+                   "--duration", str(duration), "--json", "--record", str(bag),
+                   "--work-dir", str(tmp_path / "run")], name="run")
+    assert child.wait(timeout=200) == 0, child.output()
+    run = _run_json(child)
+    offline = simulate("fig8", sample_period=dt, duration=duration).summary_dict()
+    a, b = run["final_state"], offline["final_state"]
+    for key in ("theta", "phi", "theta_dot", "phi_dot"):
+        assert abs(a[key] - b[key]) <= 1e-9, key
+    assert max(abs(x - y) for x, y in zip(a["tip"], b["tip"])) <= 1e-9
+    assert run["samples"] == offline["samples"] == round(duration / dt)
+    assert run["switch_time_s"] == pytest.approx(offline["switch_time_s"], abs=1e-9)
+    assert run["converged"] == offline["converged"] and run["diverged"] is False
+    assert run["final_tip_error_m"] == pytest.approx(offline["final_tip_error_m"], abs=1e-9)
+    assert run["samples_per_s"] > 0
+    assert run["nodes"]["plant"]["status"] == "hold"
+    # the recorder ran as one more process and got every sample
+    assert (bag / "metadata.yaml").is_file()
+    recorder = run["nodes"]["recorder"]
+    assert recorder["topics"]["/joint_command"]["recorded"] == run["samples"]
+    assert recorder["topics"]["/tip_measurement"]["missing_in_range"] == 0
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_param_cli_refuses_invalid_sample_periods_and_the_run_goes_on(
+        spawn, ros_env, rclpy_context, tmp_path):
+    """Refused values reach the caller and change nothing: the lockstep run still equals simulate.
+
+    25,000 samples (20-40 s on this machine), so that the calls happen while it runs.
+    """
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    from flexarm_observer.simulation import simulate
+
+    dt, duration = 0.001, 25.0
+    child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", str(dt), "--mode", "lockstep",
+                   "--duration", str(duration), "--json",
+                   "--work-dir", str(tmp_path / "run")], name="run")
+    got = _cli(["param", "get", "observer", "sample_period", "--timeout", "60"], ros_env, 90)
+    assert got.returncode == 0, got.stderr
+    assert float(got.stdout.strip()) == dt
+    refused = _cli(["param", "set", "observer", "sample_period", "nan", "--timeout", "30"],
+                   ros_env)
+    assert refused.returncode == 1
+    assert "sample_period" in refused.stderr and "out of range" in refused.stderr
+    refused = _cli(["param", "set", "/observer", "sample_period", "0", "--timeout", "30"],
+                   ros_env)
+    assert refused.returncode == 1 and "positive" in refused.stderr, refused.stderr
+    described = _cli(["param", "describe", "observer", "sample_period", "--json",
+                      "--timeout", "30"], ros_env)
+    assert described.returncode == 0, described.stderr
+    assert json.loads(described.stdout)["range"][1] == 0.1
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    node = rclpy.create_node("param_test", context=rclpy_context)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    try:
+        client = AsyncParameterClient(node, "/observer")
+        assert client.wait_for_services(timeout_sec=20.0)
+        for value in (-1.0, 0.2, 1e9, "x", True):
+            future = client.set_parameters([Parameter("sample_period", value=value)])
+            executor.spin_until_future_complete(future, timeout_sec=10.0)
+            result = future.result().results[0]
+            assert not result.successful and result.reason, value
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+    assert child.wait(timeout=240) == 0, child.output()
+    run = _run_json(child)
+    observer = run["nodes"]["observer"]
+    assert observer["refused_sample_periods"] >= 1  # (the range refusals are rclpy's own)
+    assert observer["sample_period_changes"] == 0 and observer["sample_period_s"] == dt
+    assert run["nodes"]["plant"]["plant_time_s"] == pytest.approx(duration)
+    offline = simulate("fig8", sample_period=dt, duration=duration).summary_dict()
+    for key in ("theta", "phi", "theta_dot", "phi_dot"):  # unharmed: still the offline run
+        assert abs(run["final_state"][key] - offline["final_state"][key]) <= 1e-9
+    assert run["converged"] and run["settling_time_s"] == pytest.approx(
+        offline["settling_time_s"], abs=1e-6)
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(60)
+def test_param_cli_reports_an_unreachable_node(ros_env):
+    result = _cli(["param", "get", "observer", "sample_period", "--timeout", "1"], ros_env)
+    assert result.returncode == 3
+    assert "not reachable" in result.stderr and ros_env["ROS_DOMAIN_ID"] in result.stderr
+
+
+# -- slow: realtime --------------------------------------------------------------------------------
+class PlantClock:
+    """Follows the plant's time from /plant_state (for timing a parameter change)."""
+
+    def __init__(self, context):
+        import rclpy
+        from rclpy.experimental.events_executor import EventsExecutor
+        from rclpy.task import Future
+
+        from flexarm_interfaces.msg import PlantState
+        from flexarm_plant.plant_node import STATE_QOS
+
+        self.node = rclpy.create_node("plant_clock", context=context)
+        self.executor = EventsExecutor(context=context)
+        self.executor.add_node(self.node)
+        self.never = Future()
+        self.start = None
+        self.t = None
+        self.status = None
+        self.node.create_subscription(PlantState, "plant_state", self._on_state, STATE_QOS)
+
+    def _on_state(self, msg):
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        if self.start is None and msg.status == msg.STATUS_RUNNING:
+            self.start = stamp
+        if self.start is not None:
+            self.t = stamp - self.start
+        self.status = msg.status
+
+    def wait_until(self, t: float, child, timeout: float = 90.0) -> None:
+        deadline = time.monotonic() + timeout
+        while self.t is None or self.t < t:
+            assert child.poll() is None, child.output()
+            assert time.monotonic() < deadline, "timed out waiting for the plant"
+            self.executor.spin_until_future_complete(self.never, timeout_sec=0.005)
+
+    def set_sample_period(self, value: float) -> None:
+        from rclpy.parameter import Parameter
+        from rclpy.parameter_client import AsyncParameterClient
+
+        if not hasattr(self, "client"):
+            self.client = AsyncParameterClient(self.node, "/observer")
+            assert self.client.wait_for_services(timeout_sec=20.0)
+        future = self.client.set_parameters([Parameter("sample_period", value=value)])
+        self.executor.spin_until_future_complete(future, timeout_sec=10.0)
+        assert future.result().results[0].successful
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+@pytest.mark.flaky(reruns=2)
+@pytest.mark.timeout(300)
+def test_realtime_converges_like_offline(spawn, ros_env, tmp_path):
+    from flexarm_observer.simulation import simulate
+
+    dt, duration = 0.004, 9.0
+    child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", str(dt), "--mode", "realtime",
+                   "--duration", str(duration), "--json", *PRIORITY,
+                   "--work-dir", str(tmp_path / "run")], name="run")
+    assert child.wait(timeout=200) == 0, child.output()
+    run = _run_json(child)
+    offline = simulate("fig8", sample_period=dt, duration=duration).summary_dict()
+    assert run["converged"] and not run["diverged"], run
+    assert run["settling_time_s"] == pytest.approx(offline["settling_time_s"], rel=0.10)
+    for key in ("latency_p50_s", "latency_p99_s", "period_p50_s", "period_p99_s",
+                "missed_samples"):
+        assert run[key] is not None, key
+    assert run["period_p50_s"] == pytest.approx(dt, rel=0.05)
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+@pytest.mark.flaky(reruns=1)
+@pytest.mark.timeout(300)
+def test_sample_period_beyond_critical_diverges_and_the_plant_stops(
+        spawn, ros_env, rclpy_context, tmp_path):
+    """4 ms, then at t = 3 s `flexarm param set observer sample_period 0.03` (offline: diverges)."""
+    child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", "0.004", "--mode", "realtime",
+                   "--duration", "12", "--json", *PRIORITY,
+                   "--work-dir", str(tmp_path / "run")], name="run")
+    clock = PlantClock(rclpy_context)
+    try:
+        clock.wait_until(3.0, child)
+        switched = _cli(["param", "set", "observer", "sample_period", "0.03"], ros_env)
+        assert switched.returncode == 0, switched.stderr
+    finally:
+        clock.close()
+    assert child.wait(timeout=120) == 0, child.output()
+    run = _run_json(child)
+    assert run["diverged"] and not run["converged"]
+    plant = run["nodes"]["plant"]
+    assert plant["status"] == "diverged" and plant["divergence"]["time_s"] > 3.0
+    assert plant["divergence"]["time_s"] < 11.0  # it stopped before the end
+    assert run["nodes"]["observer"]["sample_period_changes"] == 1
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+@pytest.mark.flaky(reruns=2)
+@pytest.mark.timeout(300)
+def test_switching_back_in_time_recovers(spawn, ros_env, rclpy_context, tmp_path):
+    """30 ms for 0.15 s of plant time, then 4 ms again: the loop settles (offline: within 0.3 s)."""
+    child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", "0.004", "--mode", "realtime",
+                   "--duration", "12", "--json", *PRIORITY,
+                   "--work-dir", str(tmp_path / "run")], name="run")
+    clock = PlantClock(rclpy_context)
+    try:
+        clock.wait_until(3.0, child)
+        clock.set_sample_period(0.03)
+        switched_at = clock.t
+        clock.wait_until(switched_at + 0.15, child)
+        clock.set_sample_period(0.004)
+        back_at = clock.t
+    finally:
+        clock.close()
+    assert child.wait(timeout=120) == 0, child.output()
+    run = _run_json(child)
+    assert not run["diverged"] and run["converged"], (switched_at, back_at, run)
+    assert run["nodes"]["observer"]["sample_period_changes"] == 2

@@ -1,0 +1,278 @@
+"""The ``plant`` node in its own process, driven by this test acting as the observer over DDS."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import REPO_ROOT
+
+CASE_FILE = REPO_ROOT / "flexarm_bringup" / "config" / "fig8.yaml"
+DT = 0.01
+
+
+def _overrides(tmp_path, **plant):
+    path = tmp_path / "plant-overrides.yaml"
+    path.write_text(yaml.safe_dump({"/**/plant": {"ros__parameters": plant}}))
+    return path
+
+
+def _start_plant(spawn, tmp_path, **plant):
+    args = ["-m", "flexarm_plant.plant_node", "--ros-args", "--params-file", str(CASE_FILE),
+            "--params-file", str(_overrides(tmp_path, **plant))]
+    return spawn(args, name="plant")
+
+
+def _offline():
+    from flexarm_bringup.cases import node_parameters
+    from flexarm_plant.case import arm_case_from_parameters
+    from flexarm_plant.dynamics import ArmDynamics
+    from flexarm_plant.integrator import PlantIntegrator
+    from flexarm_plant.plant_node import accuracy_step
+
+    case = arm_case_from_parameters(node_parameters("fig8", "plant"))
+    dynamics = ArmDynamics(case.model(), case.equilibrium().slide)
+    return case, dynamics, PlantIntegrator(dynamics, accuracy_step(case.model()))
+
+
+class Harness:
+    """This test's rclpy node: the observer's side of the plant's topics."""
+
+    def __init__(self, context, mode: str):
+        import rclpy
+        from geometry_msgs.msg import PointStamped
+        from rclpy.experimental.events_executor import EventsExecutor
+        from rclpy.task import Future
+        from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import JointState
+        from visualization_msgs.msg import MarkerArray
+
+        from flexarm_interfaces.msg import JointCommand, PlantState, TipMeasurement
+        from flexarm_plant.plant_node import STATE_QOS, control_qos
+
+        self.node = rclpy.create_node("plant_test_harness", context=context)
+        self.executor = EventsExecutor(context=context)
+        self.executor.add_node(self.node)
+        self.never = Future()
+        self.received: dict[str, list] = {k: [] for k in
+                                          ("tip", "state", "clock", "joint", "point", "markers")}
+        qos = control_qos(mode, subscription=True)
+        sub = self.node.create_subscription
+        sub(TipMeasurement, "tip_measurement", self.received["tip"].append, qos)
+        sub(PlantState, "plant_state", self.received["state"].append, STATE_QOS)
+        sub(Clock, "clock", self.received["clock"].append, 10)
+        sub(JointState, "joint_states", self.received["joint"].append, 10)
+        sub(PointStamped, "tip_point", self.received["point"].append, 10)
+        sub(MarkerArray, "arm_markers", self.received["markers"].append, 10)
+        self.commands = self.node.create_publisher(JointCommand, "joint_command", control_qos(mode))
+        self.JointCommand = JointCommand
+
+    def spin_until(self, condition, timeout: float, child=None) -> None:
+        deadline = time.monotonic() + timeout
+        while not condition():
+            if child is not None:
+                assert child.poll() is None, f"plant exited:\n{child.output()}"
+            assert time.monotonic() < deadline, "timed out"
+            self.executor.spin_until_future_complete(self.never, timeout_sec=0.02)
+
+    def command(self, seq, measurement, u, dt=DT, slide=None):
+        msg = self.JointCommand(sequence=seq, measurement_sequence=measurement.sequence,
+                                measurement_stamp=measurement.header.stamp,
+                                theta_acceleration=float(u[0]), phi_acceleration=float(u[1]),
+                                slide=slide, sample_period=dt)
+        msg.header.stamp = measurement.header.stamp
+        self.commands.publish(msg)
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+def _report(child) -> dict:
+    import json
+
+    from flexarm_plant.plant_node import REPORT_PREFIX
+
+    lines = [line for line in child.output().splitlines() if line.startswith(REPORT_PREFIX)]
+    assert lines, f"no report:\n{child.output()}"
+    return json.loads(lines[-1][len(REPORT_PREFIX):])
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_lockstep_protocol_mirrors_reset(spawn, rclpy_context, tmp_path):
+    """Measurement k -> command k -> exactly dt advanced (= the offline integrator, bit for bit)."""
+    case, dynamics, integrator = _offline()
+    slide = case.equilibrium().slide
+    child = _start_plant(spawn, tmp_path, timing_mode="lockstep", stop_time=8 * DT,
+                         mirror_rate_hz=1000.0)
+    h = Harness(rclpy_context, "lockstep")
+    try:
+        tips, states = h.received["tip"], h.received["state"]
+        h.spin_until(lambda: tips, 60.0, child)  # it starts once this harness has matched
+        z = case.initial_state(dynamics)
+        controls = [(1.0, -2.0), (0.5, 0.25), (float("nan"), 1.0), (-3.0, 4.0), (0.0, 0.0),
+                    (2.0, 2.0), (1e-3, -1e-3), (7.0, -7.0)]
+        applied = (0.0, 0.0)
+        for k, u in enumerate(controls):
+            h.spin_until(lambda k=k: len(tips) > k, 20.0, child)
+            m = tips[k]
+            assert m.sequence == k
+            assert m.header.frame_id == "world"
+            assert (m.header.stamp.sec * 10**9 + m.header.stamp.nanosec) == round(k * DT * 1e9)
+            tip = dynamics.tip_position(z)
+            assert (m.tip_position.x, m.tip_position.y, m.tip_position.z) == tuple(tip)
+            h.command(k, m, u, slide=slide)
+            if all(math.isfinite(v) for v in u):
+                applied = u  # the NaN command is dropped: the previous one holds
+            z = integrator.advance(z, applied, DT)
+        h.spin_until(lambda: states and states[-1].status == states[-1].STATUS_HOLD
+                     and len(states) > 8, 20.0, child)
+        final = states[-1]
+        assert (final.theta, final.phi, final.theta_dot, final.phi_dot) == tuple(z[:4])
+        assert list(final.u_z) == list(z[4 + dynamics.n:4 + 2 * dynamics.n])
+        assert final.slide == slide
+        assert final.command_sequence == len(controls) - 1
+        for s in states:
+            values = [s.theta, s.phi, s.theta_dot, s.phi_dot, *s.u_y, *s.u_z, s.torque_theta]
+            assert all(math.isfinite(v) for v in values)
+        clock = [c.clock.sec + c.clock.nanosec * 1e-9 for c in h.received["clock"]]
+        assert clock[0] == 0.0 and clock[-1] == pytest.approx(len(controls) * DT)
+        assert all(b > a for a, b in zip(clock, clock[1:]))
+
+        # the standard mirrors
+        h.spin_until(lambda: h.received["joint"] and h.received["point"]
+                     and h.received["markers"], 20.0, child)
+        joint = h.received["joint"][-1]
+        assert list(joint.name) == ["theta", "phi", "slide"]
+        assert joint.header.frame_id == "world"
+        markers = h.received["markers"][-1].markers
+        arm = next(m for m in markers if m.type == m.LINE_STRIP)
+        sphere = next(m for m in markers if m.type == m.SPHERE)
+        assert len(arm.points) == dynamics.n + 1
+        assert arm.header.frame_id == "world"
+        target = case.target.cartesian
+        assert (sphere.pose.position.x, sphere.pose.position.y, sphere.pose.position.z) == \
+            pytest.approx(tuple(target))
+
+        # reset: back to the initial state (time runs on), and a new measurement to answer
+        from flexarm_interfaces.srv import Reset
+
+        client = h.node.create_client(Reset, "/plant/reset")
+        assert client.wait_for_service(timeout_sec=20.0)
+        future = client.call_async(Reset.Request())
+        h.executor.spin_until_future_complete(future, timeout_sec=20.0)
+        assert future.result().success, future.result().message
+        h.spin_until(lambda: states[-1].theta == case.initial_theta, 10.0, child)
+    finally:
+        h.close()
+    assert child.stop() is not None
+    report = _report(child)
+    assert report["dropped_commands"] == 1
+    assert report["drop_reasons"] == {"non-finite acceleration": 1}
+    assert report["samples"] == len(controls)
+    assert report["resets"] == 1
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_divergence_stops_cleanly_and_wrong_slide_is_dropped(spawn, rclpy_context, tmp_path):
+    case, dynamics, _ = _offline()
+    slide = case.equilibrium().slide
+    child = _start_plant(spawn, tmp_path, timing_mode="lockstep")
+    h = Harness(rclpy_context, "lockstep")
+    try:
+        tips, states = h.received["tip"], h.received["state"]
+        h.spin_until(lambda: tips, 60.0, child)
+        h.command(0, tips[0], (1.0, 1.0), slide=slide + 0.5)  # wrong slide: dropped
+        time.sleep(0.3)
+        k = 0
+        while not (states and states[-1].status == states[-1].STATUS_DIVERGED):
+            h.spin_until(lambda k=k: states and (len(tips) > k + 1 or
+                                                 states[-1].status == states[-1].STATUS_DIVERGED),
+                         20.0, child)
+            if states[-1].status == states[-1].STATUS_DIVERGED:
+                break
+            k = len(tips) - 1
+            h.command(k, tips[k], (5e4, -5e4), slide=slide)  # far beyond anything sane
+            assert k < 500, "no divergence detected"
+        count = len(tips)
+        h.spin_until(lambda: len(states) > 2 and states[-1].status == states[-1].STATUS_DIVERGED,
+                     5.0, child)
+        time.sleep(0.5)
+        h.executor.spin_until_future_complete(h.never, timeout_sec=0.2)
+        assert len(tips) == count, "measurements after the divergence"
+        for s in states:
+            values = [s.theta, s.phi, s.theta_dot, s.phi_dot, s.theta_tip, s.phi_tip,
+                      *s.u_y, *s.u_z, *s.u_y_dot, *s.u_z_dot, s.torque_theta, s.torque_phi,
+                      s.tip_position.x, s.tip_position.y, s.tip_position.z]
+            assert all(math.isfinite(v) for v in values), "non-finite value published"
+        for m in tips:
+            assert all(math.isfinite(v) for v in (m.tip_position.x, m.tip_position.y,
+                                                   m.tip_position.z))
+    finally:
+        h.close()
+    assert child.stop() == 0, child.output()
+    report = _report(child)
+    assert report["status"] == "diverged"
+    assert report["divergence"]["reason"]
+    assert report["drop_reasons"].get("wrong slide") == 1
+    assert "DIVERGED" in child.output()
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_realtime_grid_actuation_and_parameters(spawn, rclpy_context, tmp_path):
+    """Realtime: 1 kHz measurements on an exact grid; a command acts at stamp + actuation_delay."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    case, dynamics, _ = _offline()
+    slide = case.equilibrium().slide
+    child = _start_plant(spawn, tmp_path, timing_mode="realtime", state_rate_hz=1000.0,
+                         actuation_delay=0.005)
+    h = Harness(rclpy_context, "realtime")
+    try:
+        tips, states = h.received["tip"], h.received["state"]
+        h.spin_until(lambda: len(tips) > 100, 60.0, child)
+        stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in tips])
+        assert np.all(np.diff(stamps) % 1_000_000 == 0), "measurement stamps off the 1 ms grid"
+        span = (stamps[-1] - stamps[0]) * 1e-9
+        assert len(tips) >= 0.8 * span * 1000  # best effort: allow a few losses
+        m = tips[-1]
+        h.command(41, m, (0.5, -0.5), dt=0.004, slide=slide)
+        h.spin_until(lambda: states[-1].command_sequence == 41, 10.0, child)
+        applied = next(s for s in states if s.command_sequence == 41)
+        stamp = applied.header.stamp.sec * 10**9 + applied.header.stamp.nanosec
+        m_stamp = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+        received = applied.command_received.sec * 10**9 + applied.command_received.nanosec
+        assert received > m_stamp
+        if received < m_stamp + 5_000_000:  # in time: acts exactly at stamp + 5 ms
+            assert stamp - m_stamp >= 5_000_000
+
+        # live and read-only parameters, through the parameter services
+        client = AsyncParameterClient(h.node, "/plant")
+        assert client.wait_for_services(timeout_sec=20.0)
+
+        def set_(name, value):
+            future = client.set_parameters([Parameter(name, value=value)])
+            h.executor.spin_until_future_complete(future, timeout_sec=10.0)
+            return future.result().results[0]
+
+        assert set_("divergence_fraction", 1.5).successful
+        refused = set_("divergence_fraction", -1.0)
+        assert not refused.successful and "out of range" in refused.reason
+        refused = set_("timing_mode", "lockstep")
+        assert not refused.successful and "read-only" in refused.reason
+        count = len(tips)
+        h.spin_until(lambda: len(tips) > count + 50, 10.0, child)  # still running
+    finally:
+        h.close()
+    assert child.stop() == 0, child.output()
+    report = _report(child)
+    assert report["timing_mode"] == "realtime" and report["status"] == "running"
+    assert report["commands"] >= 1
