@@ -234,6 +234,11 @@ def spin(node: Node) -> None:
             executor.spin_until_future_complete(never, timeout_sec=0.2)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # A callback that was running when SIGINT/SIGTERM shut the context down fails to
+        # publish ("publisher's context is invalid"): part of the shutdown, not an error.
+        if rclpy.ok(context=node.context):
+            raise
     finally:
         executor.shutdown()  # before destroying the node, or Fast DDS leaves /dev/shm files
 
