@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "flexarm_bringup.commands.run",  # run (the DDS node graph)
     "flexarm_bringup.commands.param",  # param get / set
     "flexarm_bringup.commands.analyze",  # analyze BAG
+    "flexarm_bringup.commands.reproduce",  # reproduce (docs/reproduction.md)
 )
 
 
