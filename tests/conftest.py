@@ -31,6 +31,17 @@ from pathlib import Path
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
+# Unit tests also run from a bare checkout (no `make setup`): then import the source trees.
+try:
+    import flexarm_bringup.cases  # noqa: F401
+    import flexarm_observer.stability  # noqa: F401
+    import flexarm_plant.integrator  # noqa: F401
+except ImportError:
+    for _pkg in ("flexarm_bringup", "flexarm_observer", "flexarm_plant"):
+        sys.path.insert(0, str(REPO_ROOT / _pkg))
+    for _name in [m for m in sys.modules if m.split(".")[0].startswith("flexarm_")]:
+        del sys.modules[_name]
 INSTALL_DIR = REPO_ROOT / "install"
 
 # Valid domain ids here are 0..101 (above, the ports collide with the ephemeral range or

@@ -2,43 +2,17 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
+import math
+from dataclasses import replace
 
+import numpy as np
+import pytest
 
-def _ensure_importable() -> None:
-    """Use the installed packages if complete, else the source trees under the repo root."""
-    try:
-        import flexarm_bringup.cases  # noqa: F401
-        import flexarm_observer.stability  # noqa: F401
-        import flexarm_plant.integrator  # noqa: F401
-    except ImportError:
-        root = Path(__file__).resolve().parents[1]
-        for pkg in ("flexarm_bringup", "flexarm_observer", "flexarm_plant"):
-            path = str(root / pkg)
-            if path not in sys.path:
-                sys.path.insert(0, path)
-        for name in [
-            m
-            for m in sys.modules
-            if m.split(".")[0] in ("flexarm_plant", "flexarm_observer", "flexarm_bringup")
-        ]:
-            del sys.modules[name]
-
-
-_ensure_importable()
-
-import math  # noqa: E402
-from dataclasses import replace  # noqa: E402
-
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-from flexarm_bringup.cases import node_parameters  # noqa: E402
-from flexarm_observer.linear_model import linear_model, measurement_delta  # noqa: E402
-from flexarm_plant.case import arm_case_from_parameters  # noqa: E402
-from flexarm_plant.dynamics import ArmDynamics  # noqa: E402
-from flexarm_plant.model import ArmModel  # noqa: E402
+from flexarm_bringup.cases import node_parameters
+from flexarm_observer.linear_model import linear_model, measurement_delta
+from flexarm_plant.case import arm_case_from_parameters
+from flexarm_plant.dynamics import ArmDynamics
+from flexarm_plant.model import ArmModel
 
 CASES = ("fig6", "fig8", "fig10")
 

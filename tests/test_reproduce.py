@@ -2,43 +2,17 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
+import json
+import math
 
+import numpy as np
+import pytest
 
-def _ensure_importable() -> None:
-    """Use the installed packages if complete, else the source trees under the repo root."""
-    try:
-        import flexarm_bringup.reproduce  # noqa: F401
-        import flexarm_observer.stability  # noqa: F401
-        import flexarm_plant.integrator  # noqa: F401
-    except ImportError:
-        root = Path(__file__).resolve().parents[1]
-        for pkg in ("flexarm_bringup", "flexarm_observer", "flexarm_plant"):
-            path = str(root / pkg)
-            if path not in sys.path:
-                sys.path.insert(0, path)
-        for name in [
-            m
-            for m in sys.modules
-            if m.split(".")[0] in ("flexarm_plant", "flexarm_observer", "flexarm_bringup")
-        ]:
-            del sys.modules[name]
-
-
-_ensure_importable()
-
-import json  # noqa: E402
-import math  # noqa: E402
-
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-from flexarm_bringup import reproduce as rep  # noqa: E402
-from flexarm_bringup.cli import main  # noqa: E402
-from flexarm_observer.controller import ControllerDesign  # noqa: E402
-from flexarm_observer.simulation import load_case, settling_time, simulate  # noqa: E402
-from flexarm_observer.stability import stability_report  # noqa: E402
+from flexarm_bringup import reproduce as rep
+from flexarm_bringup.cli import main
+from flexarm_observer.controller import ControllerDesign
+from flexarm_observer.simulation import load_case, settling_time, simulate
+from flexarm_observer.stability import stability_report
 
 
 @pytest.fixture(scope="module")
