@@ -172,6 +172,12 @@ def test_lockstep_run_equals_simulate(spawn, ros_env, tmp_path):
     recorder = run["nodes"]["recorder"]
     assert recorder["topics"]["/joint_command"]["recorded"] == run["samples"]
     assert recorder["topics"]["/tip_measurement"]["missing_in_range"] == 0
+    # loss accounting: published (the nodes' counts) against recorded, per topic
+    messages = run["messages"]
+    for topic in ("/tip_measurement", "/joint_command"):
+        assert messages[topic]["published"] == messages[topic]["recorded"] > 0
+        assert messages[topic]["lost"] == 0
+    assert messages["/joint_command"]["published"] == run["nodes"]["observer"]["samples"]
 
 
 @pytest.mark.integration

@@ -628,10 +628,42 @@ def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: st
     wall = (monitor.last_state_wall - monitor.first_running_wall
             if monitor.first_running_wall is not None else 0.0)
     summary = summarize(config, monitor, wall, reports)
+    if reports.get("recorder"):
+        summary["messages"] = loss_accounting(reports)
     reports["domain_id"] = domain
     reports["total_wall_time_s"] = time.monotonic() - t_begin
     return RunResult(summary, reports, domain, work, monitor if keep_monitor else None,
                      interrupted)
+
+
+#: Which node report counts the messages each recorded topic carried (published = sent once
+#: per sequence number; re-sent duplicates in lockstep are not counted).
+PUBLISHED_COUNTS = {
+    "/tip_measurement": ("plant", "measurements"),
+    "/joint_command": ("observer", "samples"),
+}
+
+
+def loss_accounting(reports: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """Per recorded topic: messages published (from the publishing node's report, where it
+    counts them) against messages recorded (the recorder's report), and the difference."""
+    recorder = reports.get("recorder") or {}
+    out: dict[str, dict[str, Any]] = {}
+    for topic, record in sorted((recorder.get("topics") or {}).items()):
+        recorded = int(record.get("recorded", 0))
+        published = None
+        source = PUBLISHED_COUNTS.get(topic)
+        if source is not None:
+            node_report = reports.get(source[0]) or {}
+            if source[1] in node_report:
+                published = int(node_report[source[1]])
+        out[topic] = {
+            "published": published,
+            "recorded": recorded,
+            "lost": None if published is None else max(0, published - recorded),
+            "missing_in_range": record.get("missing_in_range"),
+        }
+    return out
 
 
 def _terminate_as_interrupt() -> dict | None:
