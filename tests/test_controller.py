@@ -261,9 +261,41 @@ def test_fine_sample_is_the_exact_step_and_u_is_minus_c_alpha():
             + step.gamma_delta[k] * out.delta[k + 1]
         )
         np.testing.assert_allclose(after[k], expected, rtol=1e-13, atol=1e-15)
-    # missed samples: periods = 3 advances the estimator time by 3 dt
-    controller.update(dyn.tip_position(z), periods=3)
+    # missed samples: periods = 3 (two missed): the estimator first runs on over 2 dt with the
+    # last u and delta held (what the plant did), i.e. two more exact steps, then samples
+    held = after
+    for _ in range(2):
+        held = tuple(step.phi[k] @ held[k] + step.gamma_u[k] * u[k]
+                     + step.gamma_delta[k] * out.delta[k + 1] for k in (0, 1))
+    z2 = dyn.static_state(eq.theta + 0.01, eq.phi - 0.02)
+    out2 = controller.update(dyn.tip_position(z2), periods=3)
+    u2 = (-float(design.control_gain[0] @ held[0]), -float(design.control_gain[1] @ held[1]))
+    assert (out2.theta_acceleration, out2.phi_acceleration) == pytest.approx(u2, rel=1e-11)
+    for k in (0, 1):
+        expected = (step.phi[k] @ held[k] + step.gamma_u[k] * u2[k]
+                    + step.gamma_delta[k] * out2.delta[k + 1])
+        np.testing.assert_allclose(controller.estimate[k], expected, rtol=1e-11, atol=1e-13)
     assert controller.time == pytest.approx(4 * dt) and controller.samples == 2
+
+
+def test_missed_samples_in_coarse_control_hold_the_last_input():
+    """The open-loop coarse estimator runs on with the held command over the missed periods."""
+    design = _design("fig8")
+    dt = 0.004
+    controller = Controller(design, dt)
+    tip = (1.0, 2.0, 3.0)  # the coarse stage does not read the measurement
+    out = controller.update(tip)
+    integrator = PlantIntegrator(design.observer_dynamics, design.estimator_max_step)
+    zhat = _case("fig8")[0].initial_state(design.observer_dynamics)
+    u0 = (out.theta_acceleration, out.phi_acceleration)
+    zhat = integrator.advance(zhat, u0, dt)
+    zhat = integrator.advance(zhat, u0, 4 * dt)  # four missed samples: u0 held
+    out = controller.update(tip, periods=5)
+    u1 = design.coarse_law(*zhat[:4])
+    assert (out.theta_acceleration, out.phi_acceleration) == pytest.approx(u1, rel=1e-9)
+    np.testing.assert_allclose(controller.estimated_angles,
+                               integrator.advance(zhat, u1, dt)[:4], rtol=1e-9, atol=1e-12)
+    assert controller.time == pytest.approx(6 * dt)
 
 
 @pytest.mark.parametrize("bad", ([0.0, 1.0], [0.0, 1.0, float("nan")], "tip", [[1.0, 2.0, 3.0]]))

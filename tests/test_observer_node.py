@@ -200,3 +200,44 @@ def test_realtime_samples_the_measurement_grid(spawn, rclpy_context, tmp_path):
     finally:
         h.close()
     assert child.stop() == 0, child.output()
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(180)
+def test_realtime_missed_measurements_hold_and_the_grid_goes_on(spawn, rclpy_context, tmp_path):
+    """Measurements 40-47 never come (samples at 40 and 44 missed): the sample at 48 is taken
+    with periods = 3, the grid goes on at 52, and every command equals the library controller
+    fed the same samples (the estimator held the last command over the missed periods)."""
+    dt = 0.004
+    case, design, controller, dynamics, _ = _offline(dt)
+    child = _start_observer(spawn, tmp_path, timing_mode="realtime", sample_period=dt)
+    h = Harness(rclpy_context, "realtime")
+    try:
+        h.spin_until(lambda: h.tips.get_subscription_count() > 0
+                     and h.node.count_publishers("/joint_command") > 0, 30.0, child)
+        time.sleep(0.5)
+        tip = dynamics.tip_position(case.initial_state(dynamics))
+        t0 = time.time_ns()
+        for k in range(200):
+            target = t0 + k * 1_000_000
+            while time.time_ns() < target:
+                h.spin(0.0002)
+            if not 40 <= k < 48:
+                h.measure(k, target, tip)
+        h.spin(0.3)
+        sequences = [c.measurement_sequence for c in h.commands]
+        assert 48 in sequences and 40 not in sequences and 44 not in sequences, sequences
+        after = sequences[sequences.index(48) + 1]
+        assert after == 52, sequences  # the grid goes on from the late sample
+        assert h.commands[-1].missed_samples >= 2
+        previous = None
+        for command in h.commands:
+            seq = command.measurement_sequence
+            periods = 1 if previous is None else (seq - previous) // 4
+            out = controller.update(tip, periods)
+            assert command.theta_acceleration == pytest.approx(out.theta_acceleration, rel=1e-12)
+            assert command.phi_acceleration == pytest.approx(out.phi_acceleration, rel=1e-12)
+            previous = seq
+    finally:
+        h.close()
+    assert child.stop() == 0, child.output()

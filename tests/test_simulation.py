@@ -60,6 +60,24 @@ def test_fig8_sampled_at_4ms_converges():
     assert abs(result.phi[-1] - result.joint_targets[1]) < math.radians(0.1)
 
 
+def test_missed_samples_hold_the_last_command_and_the_loop_still_settles():
+    """Lost measurements (the plant holds the last command; the controller is told how many
+    periods passed) in coarse and in fine control: the estimate stays on the plant's time, so
+    Fig 8 at 4 ms settles close to the undisturbed run."""
+    dt = 0.004
+    clean = simulate("fig8", sample_period=dt, duration=9.0)
+    every_7th = simulate("fig8", sample_period=dt, duration=9.0,
+                         missed_samples=range(7, 2250, 7))
+    bursts = simulate("fig8", sample_period=dt, duration=9.0,
+                      missed_samples=[*range(150, 186), *range(625, 635)])
+    for run in (every_7th, bursts):
+        assert run.converged and not run.diverged
+        assert run.samples < clean.samples
+        assert run.settling_time_s == pytest.approx(clean.settling_time_s, rel=0.10)
+    # the commands held over a missed sample are the previous ones
+    np.testing.assert_array_equal(every_7th.u[7], every_7th.u[6])
+
+
 def test_runs_are_bit_identical():
     kwargs = dict(sample_period=0.01, duration=12.0, design=_design("fig10"))
     a = simulate("fig10", **kwargs)

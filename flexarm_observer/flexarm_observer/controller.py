@@ -13,12 +13,17 @@ observer model (undamped, ``equations.md`` §12) and its linear model, and the v
    that the fine law acts from ``t_1 = t_k`` on, as (70) says;
 3. ``u_k`` from the estimator state at ``t_k``: coarse PD (68)-(69) on ``theta-hat``,
    ``phi-hat`` (``u = c (theta^f - theta-hat) - d theta-hat-dot``) or fine ``u = -C alpha-hat``;
-4. the estimator advanced over ``[t_k, t_k + periods dt]`` with ``u_k`` and ``delta_k`` held
+4. the estimator advanced over ``[t_k, t_k + dt]`` with ``u_k`` and ``delta_k`` held
    (84)-(87). Fine stage: the exact step ``alpha <- Phi alpha + Gamma_u u + Gamma_delta delta``,
    the top block of ``expm([[A - L H, B u + L delta], [0, 0]] h)`` (precomputed per ``h``). Coarse
    stage: the open-loop estimator (no ``L`` injection, (67)): the nonlinear ``n-hat`` model
    integrated with :class:`flexarm_plant.integrator.PlantIntegrator` (``u`` held), or the
    linear model (exact step) when ``estimator_nonlinear_coarse`` is false.
+
+Missed samples (``update(tip, periods=k)``, ``k > 1``: the previous sample was ``k dt`` ago):
+the plant held the last command all that time, so before step 1 the estimator runs on over the
+``(k - 1) dt`` it missed with the input and ``delta`` of its last step held, and the sample then
+proceeds as above from ``t_k``.
 
 :class:`UnifiedLoop` is the continuous (``dt -> 0``) closed loop, offline only: plant and
 estimator integrated together as ``w' = L w + g(w)`` with ETDRK4
@@ -439,6 +444,8 @@ class Controller:
         self._switch_time: float | None = None
         self._u_previous = (0.0, 0.0)
         self._delta_previous: np.ndarray | None = None
+        self._u_last = (0.0, 0.0)  # the input and delta of the last estimator step
+        self._delta_last: np.ndarray | None = None
         if self._design.params.estimator_nonlinear_coarse:
             self._zhat: np.ndarray | None = zhat
             self._alpha: tuple[np.ndarray, np.ndarray] | None = None
@@ -450,14 +457,18 @@ class Controller:
     def update(self, tip_position, periods: int = 1) -> ControlOutput:
         """One sample at ``t_k`` from the measured tip position (m); see the module docstring.
 
-        ``periods``: the estimator is advanced over ``periods * dt`` (missed samples).
+        ``periods``: sample periods since the previous sample (``periods - 1`` missed). The
+        estimator first runs on over the missed ``(periods - 1) dt`` with its last input and
+        ``delta`` held (the plant held the last command), then takes this sample at ``t_k``.
         """
         tip = np.asarray(tip_position, dtype=float)
         if tip.shape != (3,) or not np.all(np.isfinite(tip)):
             raise ValueError(f"tip position must be 3 finite numbers, got {tip_position!r}")
         if isinstance(periods, bool) or int(periods) != periods or periods < 1:
             raise ValueError(f"periods must be a positive integer, got {periods!r}")
-        periods = int(periods)
+        periods = int(periods) if self._samples else 1  # nothing to hold before the first
+        if periods > 1:
+            self._hold(periods - 1)
         d = self._design
         delta = measurement_delta(tip, d.equilibrium, d.length)
         delta_used = delta
@@ -471,10 +482,11 @@ class Controller:
                 switched = True
         if self._mode == COARSE:
             u = d.coarse_law(*self.estimated_angles)
-            self._advance_coarse(u, periods)
+            self._advance_coarse(u, 1)
         else:
             u = d.fine_law(*self._alpha)
-            self._advance_fine(u, delta_used, periods)
+            self._advance_fine(u, delta_used, 1)
+        self._u_last, self._delta_last = u, delta_used
         self._time += periods * self._dt
         self._samples += 1
         sent = u
@@ -483,6 +495,13 @@ class Controller:
         self._delta_previous = delta
         mode = FINE if (self._mode == FINE) else COARSE
         return ControlOutput(float(sent[0]), float(sent[1]), mode, delta, switched)
+
+    def _hold(self, missed: int) -> None:
+        """The missed samples: ``missed * dt`` more of the last step's input and ``delta``."""
+        if self._mode == COARSE:
+            self._advance_coarse(self._u_last, missed)
+        else:
+            self._advance_fine(self._u_last, self._delta_last, missed)
 
     def _enter_fine(self) -> None:
         if self._zhat is not None:

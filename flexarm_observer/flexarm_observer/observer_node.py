@@ -263,7 +263,9 @@ class ObserverNode(Node):
         now = time.time_ns()
         if now - stamp > self._period_ns:
             self._late += 1
-        self._next_ns = stamp + periods * self._period_ns  # this sample's interval ends there
+        # the grid goes on from this sample; Controller.update(periods) first runs the estimator
+        # over the missed periods with the command the plant held
+        self._next_ns = stamp + self._period_ns
         self._sample(tip, seq, stamp_msg, periods, now)
 
     # -- the sample

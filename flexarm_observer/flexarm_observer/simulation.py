@@ -33,6 +33,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -389,6 +390,7 @@ def simulate(
     unified: bool | None = None,
     variant: LoopVariant | str | None = None,
     design: ControllerDesign | None = None,
+    missed_samples: Iterable[int] = (),
 ) -> SimulationResult:
     """Run the closed loop; see the module docstring.
 
@@ -410,6 +412,10 @@ def simulate(
     design : ControllerDesign, optional
         Reuse a design (for the same arm); saves the start-up. Its parameters are used unless
         ``controller_params`` or ``variant`` are given and differ (then a new design is made).
+    missed_samples : iterable of int, optional
+        Sampled runs: indices ``k`` of samples the controller misses (as a lost measurement
+        over DDS). The plant holds the last command over ``[t_k, t_k + dt]``; the next sample
+        taken tells the controller how many periods have passed (``Controller.update(periods)``).
     """
     t_start = time.perf_counter()
     arm_case, params = _resolve(case, controller_params, damping, initial)
@@ -484,15 +490,21 @@ def simulate(
         last = count
         startup = time.perf_counter() - t_start
         t0 = time.perf_counter()
+        missed = {int(k) for k in missed_samples if int(k) > 0}
+        u, mode, periods = (0.0, 0.0), COARSE, 1
         for k in range(count):
             zs[k] = z
-            out = controller.update(dynamics.tip_position(z))
-            u = (out.theta_acceleration, out.phi_acceleration)
+            if k in missed:  # the plant holds the last command
+                periods += 1
+            else:
+                out = controller.update(dynamics.tip_position(z), periods)
+                periods = 1
+                u, mode = (out.theta_acceleration, out.phi_acceleration), out.mode
+                if out.switched:
+                    switch = k * dt
             us[k] = u
-            modes[k] = 1 if out.mode == FINE else 0
-            if out.switched:
-                switch = k * dt
-            if unheld and out.mode == COARSE:
+            modes[k] = 1 if mode == FINE else 0
+            if unheld and mode == COARSE:
                 for _ in range(count_sub):
                     z = scheme.step(z, pd_forcing)
             else:
