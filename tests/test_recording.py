@@ -248,6 +248,18 @@ def test_recorder_refuses_an_existing_bag_directory(tmp_path, ros_env):
     assert "Traceback" not in proc.stderr
 
 
+def test_recorder_refuses_a_bad_priority(tmp_path, ros_env):
+    import subprocess
+
+    argv, python = recorder_argv()
+    proc = subprocess.run([*([sys.executable] if python else []), *argv, "--output",
+                           str(tmp_path / "bag"), "--priority", "150"], env=ros_env,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "--priority must be in 0..99" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "bag").exists()
+
+
 def test_qos_override_parsing():
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
@@ -333,6 +345,8 @@ def count_bag(bag: Path) -> tuple[dict[str, int], dict[str, list[int]]]:
 
 
 SOAK_S = float(__import__("os").environ.get("FLEXARM_RECORD_SOAK_S", "60"))
+# as in test_graph: SCHED_FIFO (plant, observer; the recorder one below) where allowed
+SOAK_PRIORITY = ["--priority", "20"] if __import__("os").geteuid() == 0 else []
 
 
 @pytest.mark.integration
@@ -344,7 +358,8 @@ def test_realtime_run_records_every_control_message(tmp_path, ros_env):
     try:
         run = subprocess_run([*flexarm_argv(), "run", "--case", "fig8", "--dt", "0.001",
                               "--mode", "realtime", "--duration", f"{SOAK_S:g}", "--record",
-                              str(bag), "--work-dir", str(work), "--json"], ros_env,
+                              str(bag), "--work-dir", str(work), "--json", *SOAK_PRIORITY],
+                             ros_env,
                              timeout=SOAK_S * 3 + 120)
     finally:
         stop_leftovers(work)
@@ -360,12 +375,9 @@ def test_realtime_run_records_every_control_message(tmp_path, ros_env):
         assert sorted(sequences[topic]) == list(range(n)), topic
         assert counts[topic] == n
     plant_time = nodes["plant"]["plant_time_s"]
-    if plant_time < SOAK_S - 1.0:
-        import warnings
-
-        warnings.warn(f"the realtime run stopped at plant time {plant_time:.2f} s of {SOAK_S:g} s "
-                      f"(diverged: {result['diverged']}); every message published until then "
-                      "was recorded", stacklevel=1)
+    # the claim is about a whole run: one that stopped early (diverged) proves too little
+    assert plant_time >= SOAK_S - 0.01 and not result["diverged"], (plant_time, result)
+    assert min(published.values()) >= SOAK_S * 1000 * 0.99, published
     print(f"\nrealtime 1 ms: plant time {plant_time:.3f} s, diverged {result['diverged']}, "
           f"published {published}, recorder cpu {report['cpu_s']:.2f} s in "
           f"{report['duration_s']:.1f} s")

@@ -202,6 +202,7 @@ class GraphConfig:
     observer_parameters: dict[str, Any] = field(default_factory=dict)
     record: str | None = None
     record_storage: str = "mcap"
+    recorder_priority: int = 0  # SCHED_FIFO of the recorder (realtime --priority N: N - 1)
     min_state_subscribers: int = 0  # listeners besides a recorder (the runner's Monitor: 1)
 
     def node_overrides(self) -> dict[str, dict[str, Any]]:
@@ -263,6 +264,8 @@ class Graph:
                 "--report", str(self.recorder_report_file), "--quiet",
                 "--meta", f"case={self.config.case}", f"mode={self.config.mode}",
                 f"sample_period={self.config.sample_period}"]
+        if self.config.recorder_priority > 0:
+            argv += ["--priority", str(self.config.recorder_priority)]
         self.processes["recorder"] = _spawn("recorder", argv, self.env, self.work_dir)
 
     def start_node(self, name: str) -> None:

@@ -75,6 +75,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--executor", choices=("events", "single"), default="events",
         help="rclpy executor (default: the EventsExecutor)",
     )
+    parser.add_argument(
+        "--priority", type=int, default=0, metavar="N",
+        help="SCHED_FIFO priority 1-99 for the recorder's threads (keep it below the control "
+             "loop's); 0 = the normal scheduler",
+    )
     parser.add_argument("-q", "--quiet", action="store_true", help="no count table at the end")
     return parser
 
@@ -134,6 +139,8 @@ def main(argv: list[str] | None = None) -> int:
         qos.update(_pairs(args.qos, "--qos"))
         for spec in qos.values():
             parse_qos_override(spec)  # refuse a bad value now, with a clear message
+        if not 0 <= args.priority <= 99:
+            raise RecorderError(f"--priority must be in 0..99, got {args.priority}")
     except RecorderError as error:
         print(f"recorder: error: {error}", file=sys.stderr)
         return 2
@@ -172,6 +179,12 @@ def main(argv: list[str] | None = None) -> int:
         else:
             executor = SingleThreadedExecutor()
         executor.add_node(node)
+        if args.priority:
+            from flexarm_plant.plant_node import sched_fifo
+
+            refused = sched_fifo(args.priority)  # after the DDS threads exist: they get it too
+            if refused:
+                print(f"recorder: warning: {refused}", file=sys.stderr)
         if args.duration is not None:
             deadline = time.monotonic() + args.duration
 

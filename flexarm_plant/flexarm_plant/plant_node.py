@@ -179,7 +179,7 @@ def doubles(values: np.ndarray) -> array.array:
     return out
 
 
-def set_realtime_priority(node: Node, priority: int) -> str | None:
+def sched_fifo(priority: int) -> str | None:
     """SCHED_FIFO at ``priority`` for every thread of this process (DDS threads included).
 
     Returns an error message when the OS refuses (no privilege), else None. 0: no change.
@@ -193,11 +193,18 @@ def set_realtime_priority(node: Node, priority: int) -> str | None:
         for tid in os.listdir("/proc/self/task"):
             os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
     except (OSError, AttributeError) as error:
-        message = f"cannot set SCHED_FIFO priority {priority}: {error}"
-        node.get_logger().warning(message)
-        return message
-    node.get_logger().info(f"SCHED_FIFO priority {priority}")
+        return f"cannot set SCHED_FIFO priority {priority}: {error}"
     return None
+
+
+def set_realtime_priority(node: Node, priority: int) -> str | None:
+    """:func:`sched_fifo`, logged through ``node``."""
+    message = sched_fifo(priority)
+    if message is not None:
+        node.get_logger().warning(message)
+    elif priority > 0:
+        node.get_logger().info(f"SCHED_FIFO priority {priority}")
+    return message
 
 
 def declare_priority(node: Node) -> int:

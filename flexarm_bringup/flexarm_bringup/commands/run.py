@@ -35,8 +35,9 @@ def register(subparsers) -> None:
     p.add_argument("--param", "-p", action="append", default=[], metavar="NODE.NAME=VALUE",
                    help="extra node parameter (YAML value), e.g. plant.divergence_fraction=1.5")
     p.add_argument("--priority", type=int, default=0, metavar="N",
-                   help="realtime mode: SCHED_FIFO priority 1-99 for the plant and observer (for "
-                        "a busy machine; needs the privilege); 0 = normal scheduling")
+                   help="realtime mode: SCHED_FIFO priority 1-99 for the plant and observer, N-1 "
+                        "for the recorder (for a busy machine; needs the privilege); 0 = normal "
+                        "scheduling")
     p.add_argument("--plot", metavar="PNG",
                    help="plot the received joint and tip angles (paper style)")
     p.add_argument("--work-dir", metavar="DIR",
@@ -99,6 +100,7 @@ def cmd_run(args) -> int:
     if args.record and Path(args.record).exists():
         raise ValueError(f"--record {args.record}: exists already; give a new directory")
     plant, observer = _parse_params(args.param)
+    recorder_priority = 0
     if args.priority:
         if not 0 < args.priority < 100:
             raise ValueError(f"--priority must be in 1..99, got {args.priority}")
@@ -109,10 +111,12 @@ def cmd_run(args) -> int:
         else:
             plant.setdefault("realtime_priority", args.priority)
             observer.setdefault("realtime_priority", args.priority)
+            # the recorder must keep up under load but never preempt the control loop
+            recorder_priority = max(1, args.priority - 1)
     config = GraphConfig(case=args.case, mode=args.mode, sample_period=args.dt,
                          duration=args.duration, plant_parameters=plant,
                          observer_parameters=observer, record=args.record,
-                         record_storage=args.storage)
+                         record_storage=args.storage, recorder_priority=recorder_priority)
 
     def on_domain(domain: int, picked: bool) -> None:
         if picked:
