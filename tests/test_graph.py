@@ -304,10 +304,6 @@ class PlantClock:
 
 @pytest.mark.integration
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "known open problem (issue 4): on this VM the realtime settling time is within 10 % of "
-    "offline in most runs (+1..+3 % measured) but not all (6.75 s vs 5.18 s seen): late "
-    "commands past the 4 ms actuation delay lengthen or break the loop"))
 @pytest.mark.timeout(300)
 def test_realtime_converges_like_offline(spawn, ros_env, tmp_path):
     from flexarm_observer.simulation import simulate
@@ -355,11 +351,6 @@ def test_sample_period_beyond_critical_diverges_and_the_plant_stops(
 
 @pytest.mark.integration
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "known open problem (issue 4): in this test's realtime run the Fig 8 loop often diverges "
-    "right after the switch to fine control (t = 2.4-2.5 s), before any change of dt; late "
-    "commands (latency p99 above the 4 ms actuation delay) are the suspect. Offline, switching "
-    "back within 0.3 s always recovers."))
 @pytest.mark.timeout(300)
 def test_switching_back_in_time_recovers(spawn, ros_env, rclpy_context, tmp_path):
     """30 ms for 0.15 s of plant time, then 4 ms again: the loop settles (offline: within 0.3 s)."""
