@@ -35,10 +35,8 @@ import time
 from collections import deque
 from typing import Any
 
-import rclpy
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from flexarm_interfaces.msg import JointCommand, ObserverState, TipMeasurement
@@ -52,9 +50,7 @@ from flexarm_plant.plant_node import (
     declare_arm_parameters,
     declare_priority,
     doubles,
-    print_report,
-    set_realtime_priority,
-    spin,
+    run_node,
     time_msg,
     time_ns,
 )
@@ -109,7 +105,7 @@ class ObserverNode(Node):
             self, "measurement_timeout", 0.5,
             "realtime: stop commanding when the newest measurement is older than this (s)",
             fp_range=(0.001, 60.0))
-        self._priority = declare_priority(self)
+        self.realtime_priority = declare_priority(self)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._case = arm_case_from_parameters(params)
@@ -152,7 +148,6 @@ class ObserverNode(Node):
         if self._mode == "realtime":
             self._timer = self.create_timer(self._ctl.sample_period, self._on_tick,
                                             clock=Clock(clock_type=ClockType.STEADY_TIME))
-        set_realtime_priority(self, self._priority)
         self._cpu_start: float | None = None
         self.get_logger().info(
             f"observer ready: case {self._case.name}, {self._mode}, "
@@ -354,22 +349,7 @@ class ObserverNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ObserverNode()
-        spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception as error:  # noqa: BLE001 - report start-up errors plainly
-        print(f"observer: error: {error}", file=sys.stderr, flush=True)
-        return 1
-    finally:
-        if node is not None:
-            print_report(node.report())
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(ObserverNode, "observer", args)
 
 
 if __name__ == "__main__":

@@ -197,6 +197,22 @@ def sched_fifo(priority: int) -> str | None:
     return None
 
 
+def sched_other() -> None:
+    """Every thread of this process back to the normal scheduler (before the teardown)."""
+    import os
+
+    try:
+        tids = os.listdir("/proc/self/task")
+        param = os.sched_param(0)
+    except (OSError, AttributeError):
+        return
+    for tid in tids:
+        try:
+            os.sched_setscheduler(int(tid), os.SCHED_OTHER, param)
+        except OSError:
+            pass  # the thread has gone
+
+
 def set_realtime_priority(node: Node, priority: int) -> str | None:
     """:func:`sched_fifo`, logged through ``node``."""
     message = sched_fifo(priority)
@@ -219,8 +235,12 @@ def print_report(report: dict) -> None:
     print(REPORT_PREFIX + json.dumps(report, default=float), flush=True)
 
 
-def spin(node: Node) -> None:
+def spin(node: Node, priority: int = 0) -> None:
     """Spin ``node`` on the EventsExecutor until SIGINT/SIGTERM (or rclpy shutdown).
+
+    ``priority`` > 0: SCHED_FIFO for the spinning only. It is raised after the start-up's
+    garbage collection and dropped before the teardown, so that neither (10^5 objects, up to
+    hundreds of ms of CPU) runs at real-time priority and stalls another real-time loop.
 
     ``EventsExecutor.spin()`` did not return on SIGINT here (rclpy 9.1.2), so the loop spins
     for 0.2 s at a time (``spin_until_future_complete`` on a future that never completes:
@@ -236,6 +256,8 @@ def spin(node: Node) -> None:
     # cyclic collector's reach, so that a full collection no longer stalls the loop for ms.
     gc.collect()
     gc.freeze()
+    if priority > 0:
+        set_realtime_priority(node, priority)  # the executor's threads exist now: all get it
     try:
         while rclpy.ok(context=node.context):
             executor.spin_until_future_complete(never, timeout_sec=0.2)
@@ -247,7 +269,34 @@ def spin(node: Node) -> None:
         if rclpy.ok(context=node.context):
             raise
     finally:
+        if priority > 0:
+            sched_other()
         executor.shutdown()  # before destroying the node, or Fast DDS leaves /dev/shm files
+
+
+def run_node(factory, name: str, args: list[str] | None = None) -> int:
+    """``main`` of a node executable: init, build ``factory()``, spin, report, tear down.
+
+    The node's ``realtime_priority`` (if any) applies while it spins (:func:`spin`). Start-up
+    errors are printed as ``NAME: error: ...`` (exit status 1); the report line is printed on
+    every exit of a node that was built.
+    """
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = factory()
+        spin(node, int(getattr(node, "realtime_priority", 0)))
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception as error:  # noqa: BLE001 - report start-up errors plainly
+        print(f"{name}: error: {error}", file=sys.stderr, flush=True)
+        return 1
+    finally:
+        if node is not None:
+            print_report(node.report())
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
 
 
 STEADY = ClockType.STEADY_TIME
@@ -316,7 +365,7 @@ class PlantNode(Node):
             self, "command_timeout", 0.5,
             "lockstep: re-send the pending measurement after this long without an answer "
             "(s, wall clock)", fp_range=(0.01, 60.0))
-        self._priority = declare_priority(self)
+        self.realtime_priority = declare_priority(self)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._case = arm_case_from_parameters(params)
@@ -366,6 +415,8 @@ class PlantNode(Node):
         self._cmd_dt = 0.0
         self._pending: list[tuple] = []  # realtime: commands waiting for their grid point
         self._lateness = np.zeros(1 << 17)  # realtime: publication lateness (ns), a ring
+        self._command_latency = np.zeros(1 << 16)  # realtime: arrival - measurement stamp (ns)
+        self._command_count = 0
         self._counts = {"commands": 0, "dropped_commands": 0, "stale_commands": 0,
                         "late_commands": 0,
                         "resent_measurements": 0, "measurements": 0, "resets": 0,
@@ -404,7 +455,6 @@ class PlantNode(Node):
         self._status_timer = self.create_timer(0.2, self._publish_status, clock=self._steady)
         self._resend_timer = None
         self._step_timer = None
-        set_realtime_priority(self, self._priority)
         self._cpu_start = 0.0
         self.get_logger().info(
             f"plant ready: case {self._case.name}, {self._mode}, n = {self._n}, "
@@ -526,6 +576,9 @@ class PlantNode(Node):
         if self._status != PlantState.STATUS_RUNNING:
             return
         step = self._step_ns
+        latency = self._command_latency
+        latency[self._command_count % len(latency)] = received - time_ns(msg.measurement_stamp)
+        self._command_count += 1
         if self._actuation_delay_ns > 0:
             # takes effect at measurement stamp + actuation_delay, on the integration grid
             due_ns = time_ns(msg.measurement_stamp) + self._actuation_delay_ns - self._stamp0_ns
@@ -787,9 +840,16 @@ class PlantNode(Node):
         if not self._step_ns or count == 0:
             return {}
         values = self._lateness[:count] * 1e-9
-        return {"publish_lateness_p50_s": float(np.percentile(values, 50)),
-                "publish_lateness_p99_s": float(np.percentile(values, 99)),
-                "publish_lateness_max_s": float(values.max())}
+        out = {"publish_lateness_p50_s": float(np.percentile(values, 50)),
+               "publish_lateness_p99_s": float(np.percentile(values, 99)),
+               "publish_lateness_max_s": float(values.max())}
+        count = min(self._command_count, len(self._command_latency))
+        if count:  # every command, not only those still in force when a state goes out
+            values = self._command_latency[:count] * 1e-9
+            out.update({"command_latency_p50_s": float(np.percentile(values, 50)),
+                        "command_latency_p99_s": float(np.percentile(values, 99)),
+                        "command_latency_max_s": float(values.max())})
+        return out
 
     def report(self) -> dict:
         end = self._wall_end or time.perf_counter()
@@ -822,22 +882,7 @@ class PlantNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = PlantNode()
-        spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception as error:  # noqa: BLE001 - report start-up errors plainly
-        print(f"plant: error: {error}", file=sys.stderr, flush=True)
-        return 1
-    finally:
-        if node is not None:
-            print_report(node.report())
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(PlantNode, "plant", args)
 
 
 if __name__ == "__main__":
