@@ -276,3 +276,44 @@ def test_realtime_grid_actuation_and_parameters(spawn, rclpy_context, tmp_path):
     report = _report(child)
     assert report["timing_mode"] == "realtime" and report["status"] == "running"
     assert report["commands"] >= 1
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_start_on_request_holds_until_the_start_service(spawn, rclpy_context, tmp_path):
+    """start_on_request: matched or not, no measurement before ~/start; refusals say why."""
+    from std_srvs.srv import Trigger
+
+    from flexarm_interfaces.msg import PlantState
+    from flexarm_plant.plant_node import STATE_QOS
+
+    child = _start_plant(spawn, tmp_path, timing_mode="realtime", start_on_request=True,
+                         min_state_subscribers=2)
+    h = Harness(rclpy_context, "realtime")  # one plant_state subscriber: one short of 2
+    client = h.node.create_client(Trigger, "/plant/start")
+
+    def call():
+        future = client.call_async(Trigger.Request())
+        h.executor.spin_until_future_complete(future, timeout_sec=10.0)
+        return future.result()
+
+    try:
+        h.spin_until(client.service_is_ready, 60.0, child)
+        h.spin_until(lambda: h.commands.get_subscription_count() > 0, 30.0, child)
+        refused = call()
+        assert not refused.success and "plant_state has 1 of 2 subscribers" in refused.message
+        h.executor.spin_until_future_complete(h.never, timeout_sec=0.5)
+        assert not h.received["tip"], "the plant ran before ~/start"
+        h.node.create_subscription(PlantState, "plant_state", lambda _: None, STATE_QOS)
+        deadline = time.monotonic() + 30.0
+        while not (result := call()).success:
+            assert "subscribers" in result.message, result.message
+            assert time.monotonic() < deadline, result.message
+            h.executor.spin_until_future_complete(h.never, timeout_sec=0.1)
+        assert result.message == "started"
+        h.spin_until(lambda: len(h.received["tip"]) > 50, 30.0, child)
+        assert call().message == "already started"
+    finally:
+        h.node.destroy_client(client)
+        h.close()
+    assert child.stop() == 0, child.output()

@@ -12,7 +12,9 @@ This is what ``flexarm run`` does, as a library (the launch file
   case file's node section);
 * the order is recorder, observer, then the plant; the plant holds at ``t = 0`` until the
   observer and ``min_state_subscribers`` listeners (this runner's :class:`Monitor`, the
-  recorder) have matched, so every series starts at the first sample;
+  recorder) have matched and the runner has called its ``~/start`` (:func:`start_plant`:
+  once the Monitor and the recorder have matched every topic), so every series starts at the
+  first sample and no endpoint of the run is matched while it runs;
 * :meth:`Graph.stop` sends SIGINT to each process group, then SIGTERM, then SIGKILL, and
   :meth:`Graph.reports` collects each node's final report (a ``FLEXARM_REPORT {json}`` line).
 
@@ -204,6 +206,7 @@ class GraphConfig:
     record_storage: str = "mcap"
     recorder_priority: int = 0  # SCHED_FIFO of the recorder (realtime --priority N: N - 1)
     min_state_subscribers: int = 0  # listeners besides a recorder (the runner's Monitor: 1)
+    start_on_request: bool = False  # the plant waits for ~/start (the runner calls it)
 
     def node_overrides(self) -> dict[str, dict[str, Any]]:
         """``{'plant': {...}, 'observer': {...}}``: the run's parameters on top of the case file.
@@ -222,6 +225,8 @@ class GraphConfig:
         subscribers = int(self.min_state_subscribers) + (1 if self.record else 0)
         if subscribers:
             plant["min_state_subscribers"] = subscribers
+        if self.start_on_request:
+            plant["start_on_request"] = True
         plant.update(self.plant_parameters)
         observer.update(self.observer_parameters)
         return {"plant": plant, "observer": observer}
@@ -314,6 +319,45 @@ def _percentile(values, q: float) -> float | None:
     import numpy as np
 
     return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else None
+
+
+def start_plant(monitor: Monitor, graph: Graph, executor, never, deadline: float,
+                startup_timeout: float) -> None:
+    """Call the plant's ``~/start`` once every endpoint of this run is matched.
+
+    That is: the Monitor hears the plant's state and the observer's commands, and the
+    recorder (if any) has subscribed to every topic it records. A listener that joined the
+    domain early cannot start the plant before them, and no endpoint of the run gets matched
+    while it runs (a match during the run held the plant's commands back by ~330 ms here).
+    """
+    from std_srvs.srv import Trigger
+
+    client = monitor.node.create_client(Trigger, "/plant/start")
+    topics = ("/joint_command", "/observer_state", "/tip_measurement", "/plant_state")
+    reason = "the plant's ~/start service did not appear"
+    try:
+        while True:
+            graph.check_alive()
+            if time.monotonic() > deadline:
+                raise GraphError(f"the plant did not start within {startup_timeout:g} s "
+                                 f"({reason}):\n{graph.processes['plant'].tail()}")
+            ready = (client.service_is_ready()
+                     and monitor.state_sub.get_publisher_count() >= 1
+                     and monitor.command_sub.get_publisher_count() >= 1
+                     and graph.recorder_ready(topics))
+            if not ready:
+                reason = "waiting for the plant, the observer and the recorder to match"
+                executor.spin_until_future_complete(never, timeout_sec=0.05)
+                continue
+            future = client.call_async(Trigger.Request())
+            executor.spin_until_future_complete(future, timeout_sec=5.0)
+            result = future.result()
+            if result is not None and (result.success or result.message == "already started"):
+                return
+            reason = result.message if result is not None else "no answer from ~/start"
+            executor.spin_until_future_complete(never, timeout_sec=0.1)
+    finally:
+        monitor.node.destroy_client(client)
 
 
 class Monitor:
@@ -556,6 +600,7 @@ def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: st
     work = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix="flexarm-run-"))
     env.setdefault("ROS_LOG_DIR", str(work / "ros_log"))
     config.min_state_subscribers = max(config.min_state_subscribers, 1)  # the Monitor
+    config.start_on_request = True  # started below, once everything this run started is matched
     if wall_timeout is None:
         wall_timeout = (120.0 + 20.0 * config.duration if config.mode == "lockstep"
                         else 60.0 + 2.0 * config.duration)
@@ -585,6 +630,7 @@ def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: st
                                  f"{startup_timeout:g} s:\n{graph.processes['observer'].tail()}")
             executor.spin_until_future_complete(never, timeout_sec=0.05)
         graph.start_node("plant")
+        start_plant(monitor, graph, executor, never, deadline, startup_timeout)
         while monitor.last_state is None or monitor.last_state.status != PlantState.STATUS_RUNNING:
             graph.check_alive()
             if time.monotonic() > deadline:

@@ -11,8 +11,11 @@ Topics (relative names; ``/`` + name in the root namespace)
     (geometry_msgs/PointStamped) and ``arm_markers`` (visualization_msgs/MarkerArray: the
     deflected arm as a LINE_STRIP, the target as a SPHERE), all in frame ``world``;
     subscribes ``joint_command`` (JointCommand).
-Service
+Services
     ``~/reset`` (flexarm_interfaces/srv/Reset): back to the initial state (time runs on).
+    ``~/start`` (std_srvs/srv/Trigger): with ``start_on_request``, the run starts when this is
+    called and the observer (and ``min_state_subscribers``) are matched; refused with the
+    reason otherwise.
 Timing modes (parameter ``timing_mode``, read-only)
     ``lockstep``: publish the measurement of ``t_k``, wait for the command answering it
     (``measurement_sequence``), advance exactly ``command.sample_period`` with
@@ -61,6 +64,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from flexarm_interfaces.msg import JointCommand, PlantState, TipMeasurement
@@ -361,6 +365,13 @@ class PlantNode(Node):
             self, "min_state_subscribers", 0,
             "hold at t = 0 until plant_state has this many subscribers (the runner, a recorder)",
             read_only=True, int_range=(0, 64))
+        self._start_on_request = declare(
+            self, "start_on_request", False,
+            "also hold at t = 0 until ~/start (std_srvs/Trigger) is called: for a runner that "
+            "knows when everything it started is matched (a listener that joins early cannot "
+            "start the run, and no endpoint of the run is matched while it runs)",
+            read_only=True)
+        self._start_requested = False
         self._command_timeout = declare(
             self, "command_timeout", 0.5,
             "lockstep: re-send the pending measurement after this long without an answer "
@@ -438,6 +449,7 @@ class PlantNode(Node):
         self._command_sub = self.create_subscription(
             JointCommand, "joint_command", callback, control_qos(self._mode, subscription=True))
         self.create_service(Reset, "~/reset", self._on_reset)
+        self.create_service(Trigger, "~/start", self._on_start)
 
         # preallocated messages (filled in place each sample)
         self._tip_msg = TipMeasurement()
@@ -488,13 +500,39 @@ class PlantNode(Node):
         return SetParametersResult(successful=True)
 
     # -- start
+    def _waiting_for(self) -> str | None:
+        """What the start still waits for (besides ~/start), or None."""
+        if self._tip_pub.get_subscription_count() < 1:
+            return "no subscriber of tip_measurement (the observer) yet"
+        if self._command_sub.get_publisher_count() < 1:
+            return "no publisher of joint_command (the observer) yet"
+        if self._state_pub.get_subscription_count() < self._min_state_subscribers:
+            return (f"plant_state has {self._state_pub.get_subscription_count()} of "
+                    f"{self._min_state_subscribers} subscribers")
+        return None
+
+    def _on_start(self, request: Trigger.Request, response: Trigger.Response):
+        if self._started:
+            response.success = False
+            response.message = "already started"
+            return response
+        waiting = self._waiting_for()
+        if waiting is not None:
+            response.success = False
+            response.message = f"not started: {waiting}"
+            return response
+        self._start_requested = True
+        self._check_start()
+        response.success = True
+        response.message = "started"
+        return response
+
     def _check_start(self) -> None:
         if self._started:
             return
-        ready = (self._tip_pub.get_subscription_count() >= 1
-                 and self._command_sub.get_publisher_count() >= 1
-                 and self._state_pub.get_subscription_count() >= self._min_state_subscribers)
-        if not ready:
+        if self._start_on_request and not self._start_requested:
+            return
+        if self._waiting_for() is not None:
             return
         self._started = True
         self._start_timer.cancel()
