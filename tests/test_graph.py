@@ -304,6 +304,8 @@ class PlantClock:
 
 @pytest.mark.integration
 @pytest.mark.slow
+@pytest.mark.flaky(reruns=1)  # a VM stall of 10-25 ms (seen a few times a minute even at
+# FIFO priority) makes a command late; one in the fine transient can spoil a run
 @pytest.mark.timeout(300)
 def test_realtime_converges_like_offline(spawn, ros_env, tmp_path):
     from flexarm_observer.simulation import simulate
@@ -351,6 +353,8 @@ def test_sample_period_beyond_critical_diverges_and_the_plant_stops(
 
 @pytest.mark.integration
 @pytest.mark.slow
+@pytest.mark.flaky(reruns=1)  # a VM stall of 10-25 ms (seen a few times a minute even at
+# FIFO priority) makes a command late; one in the fine transient can spoil a run
 @pytest.mark.timeout(300)
 def test_switching_back_in_time_recovers(spawn, ros_env, rclpy_context, tmp_path):
     """30 ms for 0.15 s of plant time, then 4 ms again: the loop settles (offline: within 0.3 s)."""
