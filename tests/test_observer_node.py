@@ -171,12 +171,13 @@ def test_lockstep_commands_equal_the_controller_and_sample_period_changes(
     assert child.stop() == 0, child.output()
 
 
-@pytest.mark.integration
-@pytest.mark.timeout(180)
-def test_realtime_samples_the_measurement_grid(spawn, rclpy_context, tmp_path):
-    """Measurements every 1 ms; dt = 4 ms: every 4th measurement is a sample, none missed."""
-    dt = 0.004
-    case, design, controller, dynamics, _ = _offline(dt)
+def _realtime_measurements(spawn, rclpy_context, tmp_path, dt, count, skip=range(0)):
+    """A realtime observer fed the fig8 rest tip every 1 ms (``count`` of them, minus ``skip``).
+
+    Returns the harness (its commands received; close it), the observer child, the library
+    controller at ``dt`` and the tip position.
+    """
+    case, _, controller, dynamics, _ = _offline(dt)
     child = _start_observer(spawn, tmp_path, timing_mode="realtime", sample_period=dt)
     h = Harness(rclpy_context, "realtime")
     try:
@@ -185,12 +186,26 @@ def test_realtime_samples_the_measurement_grid(spawn, rclpy_context, tmp_path):
         time.sleep(0.5)  # let the observer's side of the match settle
         tip = dynamics.tip_position(case.initial_state(dynamics))
         t0 = time.time_ns()
-        for k in range(400):
+        for k in range(count):
             target = t0 + k * 1_000_000
             while time.time_ns() < target:
                 h.spin(0.0002)
-            h.measure(k, target, tip)
+            if k not in skip:
+                h.measure(k, target, tip)
         h.spin(0.3)
+    except BaseException:
+        h.close()
+        raise
+    return h, child, controller, tip
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(180)
+def test_realtime_samples_the_measurement_grid(spawn, rclpy_context, tmp_path):
+    """Measurements every 1 ms; dt = 4 ms: every 4th measurement is a sample, none missed."""
+    dt = 0.004
+    h, child, _, _ = _realtime_measurements(spawn, rclpy_context, tmp_path, dt, 400)
+    try:
         assert len(h.commands) >= 90
         sequences = np.array([c.measurement_sequence for c in h.commands])
         assert sequences[0] == 0
@@ -209,22 +224,9 @@ def test_realtime_missed_measurements_hold_and_the_grid_goes_on(spawn, rclpy_con
     with periods = 3, the grid goes on at 52, and every command equals the library controller
     fed the same samples (the estimator held the last command over the missed periods)."""
     dt = 0.004
-    case, design, controller, dynamics, _ = _offline(dt)
-    child = _start_observer(spawn, tmp_path, timing_mode="realtime", sample_period=dt)
-    h = Harness(rclpy_context, "realtime")
+    h, child, controller, tip = _realtime_measurements(spawn, rclpy_context, tmp_path, dt, 200,
+                                                       skip=range(40, 48))
     try:
-        h.spin_until(lambda: h.tips.get_subscription_count() > 0
-                     and h.node.count_publishers("/joint_command") > 0, 30.0, child)
-        time.sleep(0.5)
-        tip = dynamics.tip_position(case.initial_state(dynamics))
-        t0 = time.time_ns()
-        for k in range(200):
-            target = t0 + k * 1_000_000
-            while time.time_ns() < target:
-                h.spin(0.0002)
-            if not 40 <= k < 48:
-                h.measure(k, target, tip)
-        h.spin(0.3)
         sequences = [c.measurement_sequence for c in h.commands]
         assert 48 in sequences and 40 not in sequences and 44 not in sequences, sequences
         after = sequences[sequences.index(48) + 1]
