@@ -78,6 +78,27 @@ def test_missed_samples_hold_the_last_command_and_the_loop_still_settles():
     np.testing.assert_array_equal(every_7th.u[7], every_7th.u[6])
 
 
+def test_delay_compensated_loop():
+    """delay_compensated: with no delay it is the standard loop exactly; with the plant applying
+    each command 4 ms after its sample it settles Fig 8 at 4 ms, and at 8 ms where the
+    uncompensated one-sample delay (delay_u, critical 5.5 ms) diverges."""
+    case, params = load_case("fig8")
+    dt = 0.004
+    standard = simulate(case, controller_params=params, sample_period=dt, duration=3.0)
+    none = simulate(case, sample_period=dt, duration=3.0, controller_params=replace(
+        params, variant=LoopVariant.DELAY_COMPENSATED, actuation_delay=0.0))
+    np.testing.assert_array_equal(none.u, standard.u)
+    np.testing.assert_array_equal(none.theta, standard.theta)
+    compensated = replace(params, variant=LoopVariant.DELAY_COMPENSATED, actuation_delay=0.004)
+    for period in (0.004, 0.008):
+        run = simulate(case, controller_params=compensated, sample_period=period, duration=9.0)
+        assert run.converged and not run.diverged, period
+        assert run.final_tip_error_m < 0.01
+    delayed = simulate(case, controller_params=replace(params, variant=LoopVariant.DELAY_U),
+                       sample_period=0.008, duration=9.0)
+    assert delayed.diverged
+
+
 def test_runs_are_bit_identical():
     kwargs = dict(sample_period=0.01, duration=12.0, design=_design("fig10"))
     a = simulate("fig10", **kwargs)

@@ -34,6 +34,11 @@ class LoopVariant(str, Enum):
         instead of exactly.
     ``RK4_ALL``
         one RK4 step per ``dt`` in both stages (coarse: the nonlinear n-hat model).
+    ``DELAY_COMPENSATED``
+        for a plant that applies each command ``actuation_delay`` after its measurement (the
+        realtime graph): the estimator is driven by the commands as the plant applies them
+        (each from its own instant), and ``u_k`` is computed from the estimate predicted to
+        ``t_k + actuation_delay``, when it takes effect. With a delay of 0 it is ``STANDARD``.
     ``ESTIMATOR_CLOSED``
         the plant gets ``u_k`` held, but the fine-stage estimator integrates eq (83),
         ``(A - B C - L H) alpha-hat + L delta_k``, over the interval: its own ``u = -C alpha-hat``
@@ -48,6 +53,7 @@ class LoopVariant(str, Enum):
     RK4_FINE = "rk4_fine"
     RK4_ALL = "rk4_all"
     ESTIMATOR_CLOSED = "estimator_closed"
+    DELAY_COMPENSATED = "delay_compensated"
 
 
 @dataclass(frozen=True)
@@ -74,6 +80,9 @@ class ControllerParameters:
         Plant and observer as one continuous system (``dt -> 0``), offline only.
     variant : LoopVariant
         Structure of the sampled loop; :attr:`LoopVariant.STANDARD` is the paper's.
+    actuation_delay : float
+        ``DELAY_COMPENSATED``: how long after its measurement the plant applies a command (s).
+        Optional key ``actuation_delay``.
     fine_control : bool
         ``False``: coarse control only, never switch (the paper's remark that coarse control
         with damping converges, slowly). Optional key ``fine_control``.
@@ -91,6 +100,7 @@ class ControllerParameters:
     unified: bool = False
     variant: LoopVariant = LoopVariant.STANDARD
     fine_control: bool = True
+    actuation_delay: float = 0.004
 
     def __post_init__(self) -> None:
         n = self.observer_elements
@@ -107,7 +117,7 @@ class ControllerParameters:
             if not (_is_number(value) and value > 0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
             object.__setattr__(self, name, float(value))
-        for name in ("control_decay", "observer_decay"):
+        for name in ("control_decay", "observer_decay", "actuation_delay"):
             value = getattr(self, name)
             if not (_is_number(value) and value >= 0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
@@ -146,8 +156,8 @@ def controller_parameters_from(params: Mapping[str, Any]) -> ControllerParameter
 
     E.g. ``controller_parameters_from(node_parameters(case, "observer"))``.
 
-    Keys as in the case files (:data:`OBSERVER_KEYS`, plus the optional ``loop_variant`` and
-    ``fine_control``); a
+    Keys as in the case files (:data:`OBSERVER_KEYS`, plus the optional ``loop_variant``,
+    ``fine_control`` and ``actuation_delay``); a
     missing key takes the :class:`ControllerParameters` default, keys of other sections (the
     arm's) are ignored. Raises ``ValueError`` naming the offending key.
     """
@@ -202,6 +212,8 @@ def controller_parameters_from(params: Mapping[str, Any]) -> ControllerParameter
     values["sample_period"] = number("sample_period", defaults.sample_period)
     values["unified"] = flag("unified", defaults.unified)
     values["fine_control"] = flag("fine_control", defaults.fine_control)
+    values["actuation_delay"] = number("actuation_delay", defaults.actuation_delay,
+                                       positive=False)
     variant = get("loop_variant", defaults.variant.value)
     try:
         values["variant"] = LoopVariant(variant)

@@ -20,6 +20,11 @@ observer model (undamped, ``equations.md`` §12) and its linear model, and the v
    integrated with :class:`flexarm_plant.integrator.PlantIntegrator` (``u`` held), or the
    linear model (exact step) when ``estimator_nonlinear_coarse`` is false.
 
+``delay_compensated`` (a plant that applies each command ``actuation_delay`` = ``D`` after its
+measurement, as the realtime graph does): the estimator is driven by the commands as the plant
+applies them, each from its own instant (piecewise exact steps), and ``u_k`` comes from the
+estimate predicted to ``t_k + D`` with the commands already sent, ``delta_k`` held.
+
 Missed samples (``update(tip, periods=k)``, ``k > 1``: the previous sample was ``k dt`` ago):
 the plant held the last command all that time, so before step 1 the estimator runs on over the
 ``(k - 1) dt`` it missed with the input and ``delta`` of its last step held, and the sample then
@@ -303,6 +308,7 @@ class Controller:
         self._coarse_inputs = tuple(b.reshape(-1, 1) for b in (lin.B1, lin.B2))
         self._dt = float("nan")
         self._steps: dict[int, object] = {}
+        self._fine_steps: dict[int, FineStep] = {}  # delay_compensated: per step length (ns)
         self.set_sample_period(sample_period)
         case = design.arm_case
         self.reset(case.initial_theta, case.initial_phi, case.initial_deflection)
@@ -446,6 +452,11 @@ class Controller:
         self._delta_previous: np.ndarray | None = None
         self._u_last = (0.0, 0.0)  # the input and delta of the last estimator step
         self._delta_last: np.ndarray | None = None
+        # delay_compensated: the plant's command in force and those still to come (ns, u)
+        self._u_active = (0.0, 0.0)
+        self._in_flight: list[tuple[int, tuple[float, float]]] = []
+        self._sample_ns = 0  # the last sample's instant
+        self._estimate_ns = 0  # the instant the estimate is for
         if self._design.params.estimator_nonlinear_coarse:
             self._zhat: np.ndarray | None = zhat
             self._alpha: tuple[np.ndarray, np.ndarray] | None = None
@@ -467,9 +478,11 @@ class Controller:
         if isinstance(periods, bool) or int(periods) != periods or periods < 1:
             raise ValueError(f"periods must be a positive integer, got {periods!r}")
         periods = int(periods) if self._samples else 1  # nothing to hold before the first
+        d = self._design
+        if self.variant == LoopVariant.DELAY_COMPENSATED:
+            return self._update_compensated(tip, periods)
         if periods > 1:
             self._hold(periods - 1)
-        d = self._design
         delta = measurement_delta(tip, d.equilibrium, d.length)
         delta_used = delta
         if self.variant == LoopVariant.DELAY_U_DELTA and self._delta_previous is not None:
@@ -495,6 +508,99 @@ class Controller:
         self._delta_previous = delta
         mode = FINE if (self._mode == FINE) else COARSE
         return ControlOutput(float(sent[0]), float(sent[1]), mode, delta, switched)
+
+    # -- delay_compensated ----------------------------------------------------------------------
+    def _update_compensated(self, tip: np.ndarray, periods: int) -> ControlOutput:
+        d = self._design
+        dt_ns = int(round(self._dt * 1e9))
+        delay_ns = int(round(d.params.actuation_delay * 1e9))
+        t_ns = self._sample_ns + periods * dt_ns if self._samples else 0
+        if self._estimate_ns < t_ns:  # missed samples: on to t_k with the plant's commands
+            self._set_estimate(self._propagate(self._get_estimate(), self._estimate_ns, t_ns,
+                                               self._delta_last, commit=True))
+        delta = measurement_delta(tip, d.equilibrium, d.length)
+        switched = False
+        if self._mode == COARSE:
+            theta, phi, _, _ = self.estimated_angles
+            if d.within_switch_threshold(theta, phi):
+                self._enter_fine()
+                switched = True
+        state = self._get_estimate()
+        predicted = self._propagate(state, t_ns, t_ns + delay_ns, delta, commit=False)
+        if self._mode == COARSE:
+            if self._zhat is not None:
+                u = d.coarse_law(*(float(x) for x in predicted[:4]))
+            else:
+                lin = d.linear
+                a1, a2 = predicted
+                u = d.coarse_law(lin.theta_f + float(a1[lin.angle_index]),
+                                 lin.phi_f + float(a2[lin.angle_index]),
+                                 float(a1[lin.rate_index]), float(a2[lin.rate_index]))
+        else:
+            u = d.fine_law(*predicted)
+        u = (float(u[0]), float(u[1]))
+        if delay_ns > 0:
+            self._in_flight.append((t_ns + delay_ns, u))
+        else:
+            self._u_active = u
+        self._set_estimate(self._propagate(state, t_ns, t_ns + dt_ns, delta, commit=True))
+        self._estimate_ns = t_ns + dt_ns
+        self._sample_ns = t_ns
+        self._delta_last = delta
+        self._time = self._estimate_ns * 1e-9
+        self._samples += 1
+        mode = FINE if self._mode == FINE else COARSE
+        return ControlOutput(u[0], u[1], mode, delta, switched)
+
+    def _get_estimate(self):
+        return self._zhat if self._zhat is not None else self._alpha
+
+    def _set_estimate(self, state) -> None:
+        if self._zhat is not None:
+            self._zhat = state
+        else:
+            self._alpha = state
+
+    def _propagate(self, state, t0_ns: int, t1_ns: int, delta, commit: bool):
+        """``state`` from ``t0`` to ``t1`` with each command from the instant the plant applies
+        it (``delta`` held); ``commit``: those commands are now in force (the plant's view)."""
+        active = self._u_active
+        flight = self._in_flight
+        i, t = 0, t0_ns
+        while t < t1_ns:
+            if i < len(flight) and flight[i][0] <= t:
+                active = flight[i][1]
+                i += 1
+                continue
+            end = min(t1_ns, flight[i][0]) if i < len(flight) else t1_ns
+            state = self._step_state(state, active, delta, end - t)
+            t = end
+        if commit:  # a command due exactly at t1 stays in flight: it acts from t1 on
+            self._u_active = active
+            del flight[:i]
+        return state
+
+    def _step_state(self, state, u, delta, h_ns: int):
+        """One exact step of ``h_ns`` with ``u`` (and, fine, ``delta``) held."""
+        h = h_ns * 1e-9
+        if self._mode == FINE:
+            step = self._fine_steps.get(h_ns)
+            if step is None:
+                if len(self._fine_steps) > 64:
+                    self._fine_steps.clear()
+                step = self._design.fine_step(h)
+                self._fine_steps[h_ns] = step
+            a1, a2 = state
+            return (step.phi[0] @ a1 + step.gamma_u[0] * u[0] + step.gamma_delta[0] * delta[1],
+                    step.phi[1] @ a2 + step.gamma_u[1] * u[1] + step.gamma_delta[1] * delta[2])
+        if self._zhat is not None:
+            return self._integrator.advance(state, u, h)
+        lin = self._design.linear
+        out = []
+        for k, a in enumerate((lin.A1, lin.A2)):
+            phi, gamma = exact_step(a, self._coarse_inputs[k], h)
+            out.append(phi @ state[k] + gamma[:, 0] * u[k])
+        return tuple(out)
 
     def _hold(self, missed: int) -> None:
         """The missed samples: ``missed * dt`` more of the last step's input and ``delta``."""

@@ -76,6 +76,9 @@ def _observer_parameter_table() -> list[tuple[str, Any, str, dict]]:
          "keep N-hat in eq (67) during coarse control (nonlinear n-hat model)", {}),
         ("unified", d.unified,
          "offline only (plant and observer as one continuous system); the node always samples", {}),
+        ("actuation_delay", d.actuation_delay,
+         "delay_compensated: the plant applies a command this long after its measurement (s); "
+         "the plant's actuation_delay", {"fp_range": (0.0, 1.0)}),
         ("loop_variant", d.variant.value,
          "structure of the sampled loop (flexarm_observer.config.LoopVariant); "
          "'coarse_unheld' is offline only", {}),

@@ -492,6 +492,12 @@ def simulate(
         t0 = time.perf_counter()
         missed = {int(k) for k in missed_samples if int(k) > 0}
         u, mode, periods = (0.0, 0.0), COARSE, 1
+        # delay_compensated: the plant applies each command actuation_delay after its sample
+        delay_ns = (int(round(design.params.actuation_delay * 1e9))
+                    if design.params.variant == LoopVariant.DELAY_COMPENSATED else 0)
+        dt_ns = int(round(dt * 1e9))
+        in_flight: list[tuple[int, tuple[float, float]]] = []
+        applied = (0.0, 0.0)
         for k in range(count):
             zs[k] = z
             if k in missed:  # the plant holds the last command
@@ -507,6 +513,17 @@ def simulate(
             if unheld and mode == COARSE:
                 for _ in range(count_sub):
                     z = scheme.step(z, pd_forcing)
+            elif delay_ns:
+                if k not in missed:
+                    in_flight.append((k * dt_ns + delay_ns, u))
+                t, end = k * dt_ns, (k + 1) * dt_ns
+                while t < end:
+                    if in_flight and in_flight[0][0] <= t:
+                        applied = in_flight.pop(0)[1]
+                        continue
+                    stop = min(end, in_flight[0][0]) if in_flight else end
+                    z = integrator.advance(z, applied, (stop - t) * 1e-9)
+                    t = stop
             else:
                 z = integrator.advance(z, u, dt)
             reason = divergence(z, n, length, targets)

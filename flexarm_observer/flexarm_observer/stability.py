@@ -69,6 +69,9 @@ def loop_matrix(
 ) -> np.ndarray:
     """The one-sample transition matrix of the linearised sampled loop for ``channel`` (0 or 1)."""
     variant = LoopVariant(variant)
+    if variant == LoopVariant.DELAY_COMPENSATED:
+        raise ValueError("the linear analysis has no delay_compensated loop (its state depends "
+                         "on actuation_delay); scan it with simulate")
     a = (plant.A1, plant.A2)[channel]
     b = (plant.B1, plant.B2)[channel]
     h = (plant.H1, plant.H2)[channel]
