@@ -357,3 +357,18 @@ def test_coarse_only_never_switches():
         out = controller.update(arm_case.target.cartesian)
         assert out.mode == "coarse" and not out.switched
     assert controller.switch_time is None
+
+
+def test_delay_compensated_sample_times_follow_the_sample_period_changes():
+    """A new dt counts from the next sample on: the sample after a change is one old dt after
+    the previous one (the estimate is already there), not one new dt."""
+    design = _design("fig8", "delay_compensated")
+    controller = Controller(design, 0.004)
+    tip = (1.0, 2.0, 3.0)
+    controller.update(tip)
+    assert controller.time == pytest.approx(0.004)
+    controller.set_sample_period(0.03)
+    controller.update(tip)
+    assert controller.time == pytest.approx(0.034)
+    controller.update(tip, periods=2)  # one missed sample at the new dt
+    assert controller.time == pytest.approx(0.034 + 0.03 + 0.03)

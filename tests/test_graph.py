@@ -50,8 +50,12 @@ def test_overrides_match_what_the_nodes_get():
     assert sections["/**/observer"]["ros__parameters"] == {
         "timing_mode": "lockstep", "use_sim_time": True, "sample_period": 0.004}
     realtime = GraphConfig(case="fig8").node_overrides()
-    assert realtime == {"plant": {"timing_mode": "realtime"},
-                        "observer": {"timing_mode": "realtime", "use_sim_time": False}}
+    assert realtime == {"plant": {"timing_mode": "realtime", "actuation_delay": 0.012},
+                        "observer": {"timing_mode": "realtime", "use_sim_time": False,
+                                     "actuation_delay": 0.012,
+                                     "loop_variant": "delay_compensated"}}
+    plain = GraphConfig(case="fig8", actuation_delay=None).node_overrides()
+    assert plain["observer"] == {"timing_mode": "realtime", "use_sim_time": False}
 
 
 def test_environment_is_kept_whole_and_local(monkeypatch):
@@ -127,10 +131,10 @@ def test_launch_file_mirrors_the_runner(monkeypatch):
     entities = namespace["generate_launch_description"]()
     args = {e[1]: e[2]["default_value"] for e in entities if e[0] == "arg"}
     assert args == {"case": "fig8", "sample_period": "", "mode": "realtime", "duration": "0",
-                    "params_file": ""}
+                    "actuation_delay": "", "params_file": ""}
     opaque = next(e[1] for e in entities if e[0] == "opaque")
     opaque({"case": "fig8", "mode": "realtime", "sample_period": "0.004", "duration": "0",
-            "params_file": ""})
+            "actuation_delay": "", "params_file": ""})
 
     from flexarm_bringup.graph import GraphConfig
 
@@ -304,11 +308,14 @@ class PlantClock:
 
 @pytest.mark.integration
 @pytest.mark.slow
-@pytest.mark.flaky(reruns=1)  # a VM stall of 10-25 ms (seen a few times a minute even at
-# FIFO priority) makes a command late; one in the fine transient can spoil a run
+@pytest.mark.flaky(reruns=1)  # a VM stall beyond the 12 ms actuation delay (rare, but up to
+# 200 ms seen) makes commands late and can spoil a run
 @pytest.mark.timeout(300)
 def test_realtime_converges_like_offline(spawn, ros_env, tmp_path):
-    from flexarm_observer.simulation import simulate
+    from dataclasses import replace
+
+    from flexarm_bringup.graph import REALTIME_ACTUATION_DELAY
+    from flexarm_observer.simulation import load_case, simulate
 
     dt, duration = 0.004, 9.0
     child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", str(dt), "--mode", "realtime",
@@ -316,9 +323,16 @@ def test_realtime_converges_like_offline(spawn, ros_env, tmp_path):
                    "--work-dir", str(tmp_path / "run")], name="run")
     assert child.wait(timeout=200) == 0, child.output()
     run = _run_json(child)
-    offline = simulate("fig8", sample_period=dt, duration=duration).summary_dict()
+    # the same loop offline: the plant applies each command 12 ms after its sample, the
+    # observer models it (delay_compensated); the paper's loop (no delay) is printed beside it
+    case, params = load_case("fig8")
+    loop = replace(params, variant="delay_compensated", actuation_delay=REALTIME_ACTUATION_DELAY)
+    offline = simulate(case, controller_params=loop, sample_period=dt, duration=duration)
+    paper = simulate(case, sample_period=dt, duration=duration)
+    print(f"\nrealtime t_s {run['settling_time_s']}, offline same loop "
+          f"{offline.settling_time_s:.4f}, paper's loop {paper.settling_time_s:.4f}")
     assert run["converged"] and not run["diverged"], run
-    assert run["settling_time_s"] == pytest.approx(offline["settling_time_s"], rel=0.10)
+    assert run["settling_time_s"] == pytest.approx(offline.settling_time_s, rel=0.10)
     for key in ("latency_p50_s", "latency_p99_s", "period_p50_s", "period_p99_s",
                 "missed_samples"):
         assert run[key] is not None, key
@@ -353,8 +367,8 @@ def test_sample_period_beyond_critical_diverges_and_the_plant_stops(
 
 @pytest.mark.integration
 @pytest.mark.slow
-@pytest.mark.flaky(reruns=1)  # a VM stall of 10-25 ms (seen a few times a minute even at
-# FIFO priority) makes a command late; one in the fine transient can spoil a run
+@pytest.mark.flaky(reruns=1)  # a VM stall beyond the 12 ms actuation delay (rare, but up to
+# 200 ms seen) makes commands late and can spoil a run
 @pytest.mark.timeout(300)
 def test_switching_back_in_time_recovers(spawn, ros_env, rclpy_context, tmp_path):
     """30 ms for 0.15 s of plant time, then 4 ms again: the loop settles (offline: within 0.3 s)."""

@@ -192,6 +192,12 @@ def _spawn(name: str, argv: list[str], env: Mapping[str, str], log_dir: Path) ->
     return NodeProcess(name, argv, popen, log_path)
 
 
+#: The realtime graph's actuation delay (s). The observer models it (``delay_compensated``), so it
+#: can exceed the VM's stalls (10-25 ms seen) at little cost: offline, Fig 8 settles in 5.68 s at
+#: dt = 4 ms and 5.73 s at 1 ms with it (5.18 s and 5.49 s without any delay).
+REALTIME_ACTUATION_DELAY = 0.012
+
+
 @dataclass
 class GraphConfig:
     """What to run. ``sample_period`` None keeps the case's; the dicts override node parameters."""
@@ -207,6 +213,9 @@ class GraphConfig:
     recorder_priority: int = 0  # SCHED_FIFO of the recorder (realtime --priority N: N - 1)
     min_state_subscribers: int = 0  # listeners besides a recorder (the runner's Monitor: 1)
     start_on_request: bool = False  # the plant waits for ~/start (the runner calls it)
+    #: realtime: the plant applies a command this long after its measurement, and the observer
+    #: runs the delay_compensated loop for it (None: the nodes' own parameters)
+    actuation_delay: float | None = REALTIME_ACTUATION_DELAY
 
     def node_overrides(self) -> dict[str, dict[str, Any]]:
         """``{'plant': {...}, 'observer': {...}}``: the run's parameters on top of the case file.
@@ -227,6 +236,10 @@ class GraphConfig:
             plant["min_state_subscribers"] = subscribers
         if self.start_on_request:
             plant["start_on_request"] = True
+        if self.mode == "realtime" and self.actuation_delay is not None:
+            plant["actuation_delay"] = float(self.actuation_delay)
+            observer["actuation_delay"] = float(self.actuation_delay)
+            observer["loop_variant"] = "delay_compensated"
         plant.update(self.plant_parameters)
         observer.update(self.observer_parameters)
         return {"plant": plant, "observer": observer}

@@ -4,7 +4,8 @@
 
 Arguments: ``case`` (fig6 .. fig12), ``sample_period`` (s; empty: the case's), ``mode``
 (``realtime`` | ``lockstep``), ``duration`` (plant time after which the plant holds; 0: run
-until stopped), ``params_file`` (default: the case file in this package's share). Each node
+until stopped), ``actuation_delay`` (realtime; empty: the runner's 0.012 s), ``params_file``
+(default: the case file in this package's share). Each node
 gets the case file and then the run's overrides from
 :meth:`flexarm_bringup.graph.GraphConfig.node_overrides`, the same ones the runner writes, so
 the two start the same graph. (The runner also waits for its own listener and stops the
@@ -27,11 +28,14 @@ def _nodes(context):
     mode = LaunchConfiguration("mode").perform(context)
     sample_period = LaunchConfiguration("sample_period").perform(context).strip()
     duration = float(LaunchConfiguration("duration").perform(context) or 0.0)
+    delay = LaunchConfiguration("actuation_delay").perform(context).strip()
     params_file = LaunchConfiguration("params_file").perform(context).strip() or os.path.join(
         get_package_share_directory("flexarm_bringup"), "config", f"{case}.yaml")
     config = GraphConfig(case=case, mode=mode,
                          sample_period=float(sample_period) if sample_period else None,
                          duration=duration if duration > 0 else None)
+    if delay:
+        config.actuation_delay = float(delay)
     overrides = config.node_overrides()
     return [
         Node(package="flexarm_plant", executable="plant", name="plant", output="screen",
@@ -50,6 +54,9 @@ def generate_launch_description():
                               description="timing mode of both nodes"),
         DeclareLaunchArgument("duration", default_value="0",
                               description="plant time (s) after which the plant holds; 0: never"),
+        DeclareLaunchArgument("actuation_delay", default_value="",
+                              description="realtime: plant actuation delay (s), modelled by "
+                                          "the observer; empty: 0.012"),
         DeclareLaunchArgument("params_file", default_value="",
                               description="case parameter file "
                                           "(default: share/config/<case>.yaml)"),

@@ -456,6 +456,7 @@ class Controller:
         self._u_active = (0.0, 0.0)
         self._in_flight: list[tuple[int, tuple[float, float]]] = []
         self._sample_ns = 0  # the last sample's instant
+        self._prediction: tuple[int, object] | None = None  # coarse: (instant, predicted state)
         self._estimate_ns = 0  # the instant the estimate is for
         if self._design.params.estimator_nonlinear_coarse:
             self._zhat: np.ndarray | None = zhat
@@ -514,7 +515,8 @@ class Controller:
         d = self._design
         dt_ns = int(round(self._dt * 1e9))
         delay_ns = int(round(d.params.actuation_delay * 1e9))
-        t_ns = self._sample_ns + periods * dt_ns if self._samples else 0
+        # the last step ended where the estimate is (a new dt counts from this sample on)
+        t_ns = self._estimate_ns + (periods - 1) * dt_ns if self._samples else 0
         if self._estimate_ns < t_ns:  # missed samples: on to t_k with the plant's commands
             self._set_estimate(self._propagate(self._get_estimate(), self._estimate_ns, t_ns,
                                                self._delta_last, commit=True))
@@ -526,7 +528,15 @@ class Controller:
                 self._enter_fine()
                 switched = True
         state = self._get_estimate()
-        predicted = self._propagate(state, t_ns, t_ns + delay_ns, delta, commit=False)
+        horizon = t_ns + delay_ns
+        cached = self._prediction
+        if self._mode == COARSE and cached is not None and t_ns <= cached[0] <= horizon:
+            # open loop (no delta): the last prediction is exact, so go on from it (one step
+            # instead of the whole horizon)
+            predicted = self._propagate(cached[1], cached[0], horizon, delta, commit=False)
+        else:
+            predicted = self._propagate(state, t_ns, horizon, delta, commit=False)
+        self._prediction = (horizon, predicted) if self._mode == COARSE else None
         if self._mode == COARSE:
             if self._zhat is not None:
                 u = d.coarse_law(*(float(x) for x in predicted[:4]))

@@ -38,6 +38,10 @@ def register(subparsers) -> None:
                    help="realtime mode: SCHED_FIFO priority 1-99 for the plant and observer, N-1 "
                         "for the recorder (for a busy machine; needs the privilege); 0 = normal "
                         "scheduling")
+    p.add_argument("--actuation-delay", type=float, default=None, metavar="S",
+                   help="realtime: the plant applies each command S after its measurement and "
+                        "the observer models it (loop_variant delay_compensated); default "
+                        "0.012")
     p.add_argument("--plot", metavar="PNG",
                    help="plot the received joint and tip angles (paper style)")
     p.add_argument("--work-dir", metavar="DIR",
@@ -117,6 +121,10 @@ def cmd_run(args) -> int:
                          duration=args.duration, plant_parameters=plant,
                          observer_parameters=observer, record=args.record,
                          record_storage=args.storage, recorder_priority=recorder_priority)
+    if args.actuation_delay is not None:
+        if not (0.0 <= args.actuation_delay <= 1.0):
+            raise ValueError(f"--actuation-delay must be in 0..1 s, got {args.actuation_delay}")
+        config.actuation_delay = args.actuation_delay
 
     def on_domain(domain: int, picked: bool) -> None:
         if picked:
