@@ -54,3 +54,21 @@ def test_bad_input_is_a_clear_error():
     assert "unknown case" in result.stderr and "Traceback" not in result.stderr
     result = run("modes", "--case", "fig8", "--elements", "0", check=False)
     assert result.returncode == 2 and "Traceback" not in result.stderr
+
+
+def test_simulate_with_an_actuation_delay_matches_the_library():
+    """`flexarm simulate --variant delay_compensated --actuation-delay S`: the realtime graph's
+    loop offline; a bad delay exits 2 with the reason."""
+    from dataclasses import replace
+
+    from flexarm_observer.simulation import load_case, simulate
+
+    record = json.loads(run("simulate", "--case", "fig8", "--dt", "0.004", "--duration", "9",
+                            "--variant", "delay_compensated", "--actuation-delay", "0.012",
+                            "--json").stdout)
+    case, params = load_case("fig8")
+    direct = simulate(case, sample_period=0.004, duration=9.0, controller_params=replace(
+        params, variant="delay_compensated", actuation_delay=0.012))
+    assert record["settling_time_s"] == direct.settling_time_s
+    bad = run("simulate", "--case", "fig8", "--actuation-delay", "2", check=False)
+    assert bad.returncode == 2 and "--actuation-delay must be in 0..1 s" in bad.stderr

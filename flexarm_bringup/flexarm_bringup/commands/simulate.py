@@ -40,6 +40,9 @@ def register(subparsers) -> None:
     p.add_argument("--damping", type=float, default=None, help="plant damping ratio beta")
     p.add_argument("--initial", choices=["deflected", "undeformed"], default=None)
     p.add_argument("--variant", default=None, help=VARIANT_HELP)
+    p.add_argument("--actuation-delay", type=float, default=None, metavar="S",
+                   help="delay_compensated: the plant applies each command S after its sample "
+                        "(default 0.004; flexarm run's realtime graph uses 0.012)")
     p.add_argument("--out", default=None, help="write CSV, NPZ and a PNG into this folder")
     p.add_argument("--find-critical", action="store_true",
                    help="bisect the critical sample period on the nonlinear loop")
@@ -80,9 +83,18 @@ def cmd_simulate(args) -> int:
             print_table([[s["dt_s"], s["converged"], s["diverged"], s["settling_time_s"]]
                          for s in record["scan"]], ["dt (s)", "converged", "diverged", "t_s (s)"])
         return 0
-    result = simulate(args.case, sample_period=args.dt, duration=duration, damping=args.damping,
-                      initial=args.initial, variant=args.variant,
-                      unified=True if args.unified else None)
+    controller_params = None
+    if args.actuation_delay is not None:
+        from dataclasses import replace
+
+        from flexarm_observer.simulation import load_case
+
+        if not 0.0 <= args.actuation_delay <= 1.0:
+            raise ValueError(f"--actuation-delay must be in 0..1 s, got {args.actuation_delay}")
+        controller_params = replace(load_case(args.case)[1], actuation_delay=args.actuation_delay)
+    result = simulate(args.case, controller_params=controller_params, sample_period=args.dt,
+                      duration=duration, damping=args.damping, initial=args.initial,
+                      variant=args.variant, unified=True if args.unified else None)
     record = result.summary_dict()
     if args.out:
         files = result.save(Path(args.out))
