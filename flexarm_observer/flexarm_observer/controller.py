@@ -488,12 +488,7 @@ class Controller:
         delta_used = delta
         if self.variant == LoopVariant.DELAY_U_DELTA and self._delta_previous is not None:
             delta_used = self._delta_previous
-        switched = False
-        if self._mode == COARSE:
-            theta, phi, _, _ = self.estimated_angles
-            if d.within_switch_threshold(theta, phi):
-                self._enter_fine()
-                switched = True
+        switched = self._check_switch()
         if self._mode == COARSE:
             u = d.coarse_law(*self.estimated_angles)
             self._advance_coarse(u, 1)
@@ -521,12 +516,7 @@ class Controller:
             self._set_estimate(self._propagate(self._get_estimate(), self._estimate_ns, t_ns,
                                                self._delta_last, commit=True))
         delta = measurement_delta(tip, d.equilibrium, d.length)
-        switched = False
-        if self._mode == COARSE:
-            theta, phi, _, _ = self.estimated_angles
-            if d.within_switch_threshold(theta, phi):
-                self._enter_fine()
-                switched = True
+        switched = self._check_switch()
         state = self._get_estimate()
         horizon = t_ns + delay_ns
         cached = self._prediction
@@ -611,6 +601,16 @@ class Controller:
             phi, gamma = exact_step(a, self._coarse_inputs[k], h)
             out.append(phi @ state[k] + gamma[:, 0] * u[k])
         return tuple(out)
+
+    def _check_switch(self) -> bool:
+        """Eq (70) on the estimate at ``t_k``: enter fine control (once); True if it did now."""
+        if self._mode != COARSE:
+            return False
+        theta, phi, _, _ = self.estimated_angles
+        if not self._design.within_switch_threshold(theta, phi):
+            return False
+        self._enter_fine()
+        return True
 
     def _hold(self, missed: int) -> None:
         """The missed samples: ``missed * dt`` more of the last step's input and ``delta``."""
