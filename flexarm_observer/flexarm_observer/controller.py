@@ -350,11 +350,15 @@ class Controller:
     @property
     def estimated_angles(self) -> tuple[float, float, float, float]:
         """``(theta-hat, phi-hat, theta-hat-dot, phi-hat-dot)``."""
+        return self._angles_of(self._get_estimate())
+
+    def _angles_of(self, state) -> tuple[float, float, float, float]:
+        """The joint angles and rates of an estimator state (n-hat state or ``alpha`` pair)."""
         if self._zhat is not None:
-            z = self._zhat
+            z = state
             return float(z[0]), float(z[1]), float(z[2]), float(z[3])
         lin = self._design.linear
-        a1, a2 = self._alpha
+        a1, a2 = state
         return (
             lin.theta_f + float(a1[lin.angle_index]),
             lin.phi_f + float(a2[lin.angle_index]),
@@ -455,7 +459,6 @@ class Controller:
         # delay_compensated: the plant's command in force and those still to come (ns, u)
         self._u_active = (0.0, 0.0)
         self._in_flight: list[tuple[int, tuple[float, float]]] = []
-        self._sample_ns = 0  # the last sample's instant
         self._prediction: tuple[int, object] | None = None  # coarse: (instant, predicted state)
         self._estimate_ns = 0  # the instant the estimate is for
         if self._design.params.estimator_nonlinear_coarse:
@@ -518,34 +521,31 @@ class Controller:
         delta = measurement_delta(tip, d.equilibrium, d.length)
         switched = self._check_switch()
         state = self._get_estimate()
-        horizon = t_ns + delay_ns
+        step_end, horizon = t_ns + dt_ns, t_ns + delay_ns
+        start = t_ns
+        if delay_ns >= dt_ns:  # this sample's step is the start of the prediction: take it once
+            state = self._propagate(state, t_ns, step_end, delta, commit=True)
+            self._set_estimate(state)
+            start = step_end
         cached = self._prediction
-        if self._mode == COARSE and cached is not None and t_ns <= cached[0] <= horizon:
+        if self._mode == COARSE and cached is not None and start <= cached[0] <= horizon:
             # open loop (no delta): the last prediction is exact, so go on from it (one step
             # instead of the whole horizon)
-            predicted = self._propagate(cached[1], cached[0], horizon, delta, commit=False)
-        else:
-            predicted = self._propagate(state, t_ns, horizon, delta, commit=False)
+            start, state = cached
+        predicted = self._propagate(state, start, horizon, delta, commit=False)
         self._prediction = (horizon, predicted) if self._mode == COARSE else None
         if self._mode == COARSE:
-            if self._zhat is not None:
-                u = d.coarse_law(*(float(x) for x in predicted[:4]))
-            else:
-                lin = d.linear
-                a1, a2 = predicted
-                u = d.coarse_law(lin.theta_f + float(a1[lin.angle_index]),
-                                 lin.phi_f + float(a2[lin.angle_index]),
-                                 float(a1[lin.rate_index]), float(a2[lin.rate_index]))
+            u = d.coarse_law(*self._angles_of(predicted))
         else:
             u = d.fine_law(*predicted)
         u = (float(u[0]), float(u[1]))
         if delay_ns > 0:
-            self._in_flight.append((t_ns + delay_ns, u))
+            self._in_flight.append((horizon, u))
         else:
             self._u_active = u
-        self._set_estimate(self._propagate(state, t_ns, t_ns + dt_ns, delta, commit=True))
-        self._estimate_ns = t_ns + dt_ns
-        self._sample_ns = t_ns
+        if delay_ns < dt_ns:  # on from the prediction: u_k acts from t_k + delay
+            self._set_estimate(self._propagate(predicted, horizon, step_end, delta, commit=True))
+        self._estimate_ns = step_end
         self._delta_last = delta
         self._time = self._estimate_ns * 1e-9
         self._samples += 1
