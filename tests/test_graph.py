@@ -306,6 +306,13 @@ class PlantClock:
         self.node.destroy_node()
 
 
+def _realtime_fig8(spawn, tmp_path, duration: float, dt: float = 0.004):
+    """``flexarm run`` of Fig 8 in realtime mode (FIFO priority where allowed), as a child."""
+    return spawn([*CLI[1:], "run", "--case", "fig8", "--dt", str(dt), "--mode", "realtime",
+                  "--duration", str(duration), "--json", *PRIORITY,
+                  "--work-dir", str(tmp_path / "run")], name="run")
+
+
 @pytest.mark.integration
 @pytest.mark.slow
 @pytest.mark.flaky(reruns=1)  # a VM stall beyond the 12 ms actuation delay (rare, but up to
@@ -318,9 +325,7 @@ def test_realtime_converges_like_offline(spawn, ros_env, tmp_path):
     from flexarm_observer.simulation import load_case, simulate
 
     dt, duration = 0.004, 9.0
-    child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", str(dt), "--mode", "realtime",
-                   "--duration", str(duration), "--json", *PRIORITY,
-                   "--work-dir", str(tmp_path / "run")], name="run")
+    child = _realtime_fig8(spawn, tmp_path, duration, dt)
     assert child.wait(timeout=200) == 0, child.output()
     run = _run_json(child)
     # the same loop offline: the plant applies each command 12 ms after its sample, the
@@ -346,9 +351,7 @@ def test_realtime_converges_like_offline(spawn, ros_env, tmp_path):
 def test_sample_period_beyond_critical_diverges_and_the_plant_stops(
         spawn, ros_env, rclpy_context, tmp_path):
     """4 ms, then at t = 3 s `flexarm param set observer sample_period 0.03` (offline: diverges)."""
-    child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", "0.004", "--mode", "realtime",
-                   "--duration", "12", "--json", *PRIORITY,
-                   "--work-dir", str(tmp_path / "run")], name="run")
+    child = _realtime_fig8(spawn, tmp_path, duration=12.0)
     clock = PlantClock(rclpy_context)
     try:
         clock.wait_until(3.0, child)
@@ -372,9 +375,7 @@ def test_sample_period_beyond_critical_diverges_and_the_plant_stops(
 @pytest.mark.timeout(300)
 def test_switching_back_in_time_recovers(spawn, ros_env, rclpy_context, tmp_path):
     """30 ms for 0.15 s of plant time, then 4 ms again: the loop settles (offline: within 0.3 s)."""
-    child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", "0.004", "--mode", "realtime",
-                   "--duration", "12", "--json", *PRIORITY,
-                   "--work-dir", str(tmp_path / "run")], name="run")
+    child = _realtime_fig8(spawn, tmp_path, duration=12.0)
     clock = PlantClock(rclpy_context)
     try:
         clock.wait_until(3.0, child)

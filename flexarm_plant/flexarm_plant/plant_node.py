@@ -615,11 +615,12 @@ class PlantNode(Node):
             return
         step = self._step_ns
         latency = self._command_latency
-        latency[self._command_count % len(latency)] = received - time_ns(msg.measurement_stamp)
+        measured_ns = time_ns(msg.measurement_stamp)
+        latency[self._command_count % len(latency)] = received - measured_ns
         self._command_count += 1
         if self._actuation_delay_ns > 0:
             # takes effect at measurement stamp + actuation_delay, on the integration grid
-            due_ns = time_ns(msg.measurement_stamp) + self._actuation_delay_ns - self._stamp0_ns
+            due_ns = measured_ns + self._actuation_delay_ns - self._stamp0_ns
             effective = -(-due_ns // step)
             if due_ns <= received - self._stamp0_ns:  # its instant has passed: acts now
                 self._counts["late_commands"] += 1
