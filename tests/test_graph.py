@@ -315,8 +315,8 @@ def _realtime_fig8(spawn, tmp_path, duration: float, dt: float = 0.004):
 
 @pytest.mark.integration
 @pytest.mark.slow
-@pytest.mark.flaky(reruns=1)  # a VM stall beyond the 12 ms actuation delay (rare, but up to
-# 200 ms seen) makes commands late and can spoil a run
+@pytest.mark.flaky(reruns=2)  # a VM stall beyond the 12 ms actuation delay (up to 200 ms
+# seen; about 1 run in 7 here) makes commands late and can spoil a run
 @pytest.mark.timeout(300)
 def test_realtime_converges_like_offline(spawn, ros_env, tmp_path):
     from dataclasses import replace
@@ -370,8 +370,8 @@ def test_sample_period_beyond_critical_diverges_and_the_plant_stops(
 
 @pytest.mark.integration
 @pytest.mark.slow
-@pytest.mark.flaky(reruns=1)  # a VM stall beyond the 12 ms actuation delay (rare, but up to
-# 200 ms seen) makes commands late and can spoil a run
+@pytest.mark.flaky(reruns=2)  # a VM stall beyond the 12 ms actuation delay (up to 200 ms
+# seen; about 1 run in 7 here) makes commands late and can spoil a run
 @pytest.mark.timeout(300)
 def test_switching_back_in_time_recovers(spawn, ros_env, rclpy_context, tmp_path):
     """30 ms for 0.15 s of plant time, then 4 ms again: the loop settles (offline: within 0.3 s)."""
