@@ -53,11 +53,12 @@ def plant_state(seq, ns, theta, phi, theta_dot, phi_dot, theta_tip, phi_tip, tip
         theta_tip=theta_tip, phi_tip=phi_tip, torque_theta=0.0, torque_phi=0.0,
         tip_position=T["geometry_msgs/msg/Point"](x=tip[0], y=tip[1], z=tip[2]),
         command_sequence=cmd_seq, command_stamp=stamp(cmd_stamp_ns),
-        command_received=stamp(cmd_received_ns), status=status)
+        command_received=stamp(cmd_received_ns), status=status, session=1, time=ns * 1e-9,
+        reason="")
 
 
 def command(seq, ns, meas_seq, meas_ns, mode, dt, missed, u=(0.0, 0.0)):
-    return T[CMD](header=header(ns), sequence=seq, measurement_sequence=meas_seq,
+    return T[CMD](header=header(ns), sequence=seq, session=1, measurement_sequence=meas_seq,
                   measurement_stamp=stamp(meas_ns), theta_acceleration=u[0],
                   phi_acceleration=u[1], slide=0.1, mode=mode, sample_period=dt,
                   missed_samples=missed)

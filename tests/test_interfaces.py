@@ -21,6 +21,7 @@ EXPECTED_FIELDS = {
     "JointCommand": {
         "header": "std_msgs/Header",
         "sequence": "uint64",
+        "session": "uint64",
         "measurement_sequence": "uint64",
         "measurement_stamp": "builtin_interfaces/Time",
         "theta_acceleration": "double",
@@ -33,6 +34,8 @@ EXPECTED_FIELDS = {
     "PlantState": {
         "header": "std_msgs/Header",
         "sequence": "uint64",
+        "session": "uint64",
+        "time": "double",
         "theta": "double",
         "theta_dot": "double",
         "phi": "double",
@@ -51,6 +54,16 @@ EXPECTED_FIELDS = {
         "command_stamp": "builtin_interfaces/Time",
         "command_received": "builtin_interfaces/Time",
         "status": "uint8",
+        "reason": "string",
+    },
+    "ObserverReady": {
+        "header": "std_msgs/Header",
+        "session": "uint64",
+        "plant_state_sequence": "uint64",
+        "plant_time": "double",
+        "sample_period": "double",
+        "loop_variant": "string",
+        "ready": "boolean",
     },
     "ObserverState": {
         "header": "std_msgs/Header",
@@ -78,6 +91,7 @@ def test_message_definitions():
     assert (msg.JointCommand.MODE_COARSE, msg.JointCommand.MODE_FINE) == (0, 1)
     assert msg.JointCommand.MODE_HOLD == 2
     assert msg.PlantState.STATUS_RUNNING == 0
+    assert (msg.PlantState.STATUS_WAITING, msg.PlantState.STATUS_FAULT) == (3, 4)
     assert msg.PlantState.STATUS_DIVERGED == 1
     assert msg.PlantState.STATUS_HOLD == 2
 

@@ -11,6 +11,9 @@ std_msgs/Header header
 # Running count of commands published by the observer.
 uint64 sequence
 
+# The plant session the observer is synchronised to (ObserverReady.session).
+uint64 session
+
 # Sequence number of the TipMeasurement this command answers.
 uint64 measurement_sequence
 

@@ -4,12 +4,22 @@
 uint8 STATUS_RUNNING=0
 uint8 STATUS_DIVERGED=1
 uint8 STATUS_HOLD=2
+# Waiting at t = 0 for an observer to say it is ready (ObserverReady).
+uint8 STATUS_WAITING=3
+# Stopped by a safety rule (watchdog, implausible input): braked, waiting to be re-armed.
+uint8 STATUS_FAULT=4
 
 # header.stamp: plant clock at this state.
 std_msgs/Header header
 
 # Running count of states published by the plant.
 uint64 sequence
+
+# Session token: drawn at the plant's start and at each reset; an observer answers it.
+uint64 session
+
+# Plant time (s since the start of the session).
+float64 time
 
 # Joint angles, rad, and joint rates, rad/s.
 float64 theta
@@ -48,3 +58,6 @@ builtin_interfaces/Time command_received
 
 # One of the STATUS_* constants.
 uint8 status
+
+# Why the plant is not running (waiting, hold, diverged, fault); empty while running.
+string reason
