@@ -44,6 +44,12 @@ except ImportError:
         del sys.modules[_name]
 INSTALL_DIR = REPO_ROOT / "install"
 
+# Test modules are imported by path (pytest.ini: --import-mode=importlib), so the tree can
+# mirror the packages (tests/<package>/test_<module>.py); the shared peers live here.
+TESTS_DIR = Path(__file__).resolve().parent
+if str(TESTS_DIR) not in sys.path:
+    sys.path.insert(0, str(TESTS_DIR))
+
 # Valid domain ids here are 0..101 (above, the ports collide with the ephemeral range or
 # overflow); 0 is left to interactive use.
 _DOMAIN_MIN, _DOMAIN_COUNT = 1, 101

@@ -10,7 +10,7 @@ import pytest
 
 import _interfaces_peer as peer
 
-PEER = Path(__file__).with_name("_interfaces_peer.py")
+PEER = Path(__file__).parents[1] / "_interfaces_peer.py"
 
 EXPECTED_FIELDS = {
     "TipMeasurement": {
