@@ -12,6 +12,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/JointCommand.msg"
   "msg/PlantState.msg"
   "msg/ObserverReady.msg"
+  "msg/ActuationEvent.msg"
   "msg/ObserverState.msg"
   "srv/Reset.srv"
   DEPENDENCIES std_msgs geometry_msgs builtin_interfaces

@@ -264,7 +264,7 @@ class PlantClock:
         from rclpy.task import Future
 
         from flexarm_interfaces.msg import PlantState
-        from flexarm_plant.plant_node import STATE_QOS
+        from flexarm_plant.ros_support import STATE_QOS
 
         self.node = rclpy.create_node("plant_clock", context=context)
         self.executor = EventsExecutor(context=context)

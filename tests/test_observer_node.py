@@ -25,8 +25,7 @@ def _offline(dt):
     from flexarm_observer.controller import Controller, ControllerDesign
     from flexarm_observer.simulation import load_case
     from flexarm_plant.dynamics import ArmDynamics
-    from flexarm_plant.integrator import PlantIntegrator
-    from flexarm_plant.plant_node import accuracy_step
+    from flexarm_plant.integrator import PlantIntegrator, accuracy_step
 
     case, params = load_case("fig8")
     design = ControllerDesign.from_case(case, params)
@@ -44,7 +43,7 @@ class Harness:
         from rclpy.task import Future
 
         from flexarm_interfaces.msg import JointCommand, ObserverState, TipMeasurement
-        from flexarm_plant.plant_node import STATE_QOS, control_qos
+        from flexarm_plant.ros_support import STATE_QOS, control_qos
 
         self.node = rclpy.create_node("observer_test_harness", context=context)
         self.executor = EventsExecutor(context=context)

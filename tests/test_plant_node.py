@@ -31,8 +31,7 @@ def _offline():
     from flexarm_bringup.cases import node_parameters
     from flexarm_plant.case import arm_case_from_parameters
     from flexarm_plant.dynamics import ArmDynamics
-    from flexarm_plant.integrator import PlantIntegrator
-    from flexarm_plant.plant_node import accuracy_step
+    from flexarm_plant.integrator import PlantIntegrator, accuracy_step
 
     case = arm_case_from_parameters(node_parameters("fig8", "plant"))
     dynamics = ArmDynamics(case.model(), case.equilibrium().slide)
@@ -52,7 +51,7 @@ class Harness:
         from visualization_msgs.msg import MarkerArray
 
         from flexarm_interfaces.msg import JointCommand, PlantState, TipMeasurement
-        from flexarm_plant.plant_node import STATE_QOS, control_qos
+        from flexarm_plant.ros_support import STATE_QOS, control_qos
 
         self.node = rclpy.create_node("plant_test_harness", context=context)
         self.executor = EventsExecutor(context=context)
@@ -95,7 +94,7 @@ class Harness:
 def _report(child) -> dict:
     import json
 
-    from flexarm_plant.plant_node import REPORT_PREFIX
+    from flexarm_plant.ros_support import REPORT_PREFIX
 
     lines = [line for line in child.output().splitlines() if line.startswith(REPORT_PREFIX)]
     assert lines, f"no report:\n{child.output()}"
@@ -285,7 +284,7 @@ def test_start_on_request_holds_until_the_start_service(spawn, rclpy_context, tm
     from std_srvs.srv import Trigger
 
     from flexarm_interfaces.msg import PlantState
-    from flexarm_plant.plant_node import STATE_QOS
+    from flexarm_plant.ros_support import STATE_QOS
 
     child = _start_plant(spawn, tmp_path, timing_mode="realtime", start_on_request=True,
                          min_state_subscribers=2)

@@ -386,7 +386,7 @@ class Monitor:
         from rclpy.qos import QoSProfile, ReliabilityPolicy
 
         from flexarm_interfaces.msg import JointCommand, PlantState
-        from flexarm_plant.plant_node import STATE_QOS
+        from flexarm_plant.ros_support import STATE_QOS
 
         self.node = rclpy.create_node("flexarm_run_monitor", context=context)
         self.PlantState = PlantState

@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
             executor = SingleThreadedExecutor()
         executor.add_node(node)
         if args.priority:
-            from flexarm_plant.plant_node import sched_fifo
+            from flexarm_plant.ros_support import sched_fifo
 
             refused = sched_fifo(args.priority)  # after the DDS threads exist: they get it too
             if refused:

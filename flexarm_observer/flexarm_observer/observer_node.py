@@ -42,7 +42,7 @@ from rclpy.node import Node
 from flexarm_interfaces.msg import JointCommand, ObserverState, TipMeasurement
 from flexarm_interfaces.srv import Reset
 from flexarm_plant.case import arm_case_from_parameters
-from flexarm_plant.plant_node import (
+from flexarm_plant.ros_support import (
     STATE_QOS,
     TIMING_MODES,
     control_qos,

@@ -65,6 +65,18 @@ EXPECTED_FIELDS = {
         "loop_variant": "string",
         "ready": "boolean",
     },
+    "ActuationEvent": {
+        "header": "std_msgs/Header",
+        "session": "uint64",
+        "command_sequence": "uint64",
+        "measurement_sequence": "uint64",
+        "measurement_stamp": "builtin_interfaces/Time",
+        "received": "builtin_interfaces/Time",
+        "theta_acceleration": "double",
+        "phi_acceleration": "double",
+        "outcome": "uint8",
+        "reason": "string",
+    },
     "ObserverState": {
         "header": "std_msgs/Header",
         "sequence": "uint64",
