@@ -65,9 +65,11 @@ $(BUILD_STAMP): $(VENV_STAMP) $(addprefix $(ROOT)/,$(PKG_FILES))
 lint: setup
 	$(IN_ENV) ruff check .
 
-# ruff first, then pytest even if ruff failed (both verdicts in one run); fails if either did.
+# ruff, the import contracts (.importlinter) and mypy over the cores (mypy.ini), then pytest even
+# if one of those failed (every verdict in one run); fails if any did.
 test: setup
-	$(IN_ENV) rc=0; ruff check . || rc=$$?; python -m pytest $(PYTEST_ARGS) || rc=$$?; exit $$rc
+	$(IN_ENV) rc=0; ruff check . || rc=$$?; lint-imports --no-cache || rc=$$?; \
+	  mypy || rc=$$?; python -m pytest $(PYTEST_ARGS) || rc=$$?; exit $$rc
 
 # --- run: the demo: the Fig 8 arm over DDS in realtime at a stable dt (4 ms), recorded. ---
 # Plant and observer are separate processes on a free ROS domain (LOCALHOST discovery); the
