@@ -40,9 +40,10 @@ from typing import Any
 
 import numpy as np
 
+from flexarm_plant.actuation import ActuationModel, FixedDelay, ZeroOrderHold
 from flexarm_plant.case import ArmCase, arm_case_from_parameters
 from flexarm_plant.dynamics import ArmDynamics
-from flexarm_plant.integrator import PlantIntegrator
+from flexarm_plant.simulator import DivergenceRule, PlantSimulator
 
 from .config import ControllerParameters, LoopVariant, controller_parameters_from
 from .controller import (
@@ -57,11 +58,10 @@ from .controller import (
 
 SETTLING_BAND_DEG = 0.1
 MIN_DWELL_S = 1.0
-#: Tip deflection (multiple of the beam length) counted as divergence. Not 0.5: converging
-#: unified runs reach 0.17 l (Fig 6), 0.74 l (Fig 8), 0.52 l (Figs 9, 10) during the coarse swing
-#: (the paper's linear beam model far outside small deflections).
-DIVERGENCE_DEFLECTION = 2.0
-DIVERGENCE_ANGLE_DEG = 90.0
+#: The divergence rule's bounds offline (:class:`flexarm_plant.simulator.DivergenceRule`):
+#: tip deflection as a multiple of the beam length, joint error from the target (deg).
+DIVERGENCE_DEFLECTION = DivergenceRule.deflection_fraction
+DIVERGENCE_ANGLE_DEG = math.degrees(DivergenceRule.joint_error_limit)
 
 
 def load_case(name: str) -> tuple[ArmCase, ControllerParameters]:
@@ -346,19 +346,19 @@ def summarize_series(
 def divergence(
     z: np.ndarray, layout_n: int, length: float, targets: tuple[float, float]
 ) -> str | None:
-    """Reason the plant state counts as diverged, or ``None``."""
-    if not np.all(np.isfinite(z)):
-        return "non-finite state"
-    n = layout_n
-    deflection = math.hypot(z[3 + n], z[3 + 2 * n])
-    if deflection > DIVERGENCE_DEFLECTION * length:
-        return (
-            f"tip deflection {deflection:.3g} m above {DIVERGENCE_DEFLECTION:g} of the arm length"
-        )
-    limit = math.radians(DIVERGENCE_ANGLE_DEG)
-    if abs(z[0] - targets[0]) > limit or abs(z[1] - targets[1]) > limit:
-        return f"joint angle error above {DIVERGENCE_ANGLE_DEG:g} deg"
-    return None
+    """Reason the plant state counts as diverged (the default :class:`DivergenceRule`), or None."""
+    return DivergenceRule(float(length), (float(targets[0]), float(targets[1]))).reason(
+        z, layout_n)
+
+
+def _plant_actuation(params: ControllerParameters,
+                     actuation: ActuationModel | None) -> ActuationModel:
+    """The plant's actuation model: the one given, else what the loop variant implies."""
+    if actuation is not None:
+        return actuation
+    if params.variant == LoopVariant.DELAY_COMPENSATED and params.actuation_delay > 0.0:
+        return FixedDelay(params.actuation_delay)
+    return ZeroOrderHold()
 
 
 def _resolve(case, controller_params, damping, initial) -> tuple[ArmCase, ControllerParameters]:
@@ -391,6 +391,7 @@ def simulate(
     variant: LoopVariant | str | None = None,
     design: ControllerDesign | None = None,
     missed_samples: Iterable[int] = (),
+    actuation: ActuationModel | None = None,
 ) -> SimulationResult:
     """Run the closed loop; see the module docstring.
 
@@ -416,6 +417,11 @@ def simulate(
         Sampled runs: indices ``k`` of samples the controller misses (as a lost measurement
         over DDS). The plant holds the last command over ``[t_k, t_k + dt]``; the next sample
         taken tells the controller how many periods have passed (``Controller.update(periods)``).
+    actuation : ActuationModel, optional
+        Sampled runs: when the plant applies each command
+        (:mod:`flexarm_plant.actuation`). Default: a zero-order hold from the sample instant,
+        or for ``delay_compensated`` a :class:`~flexarm_plant.actuation.FixedDelay` of the
+        parameters' ``actuation_delay``.
     """
     t_start = time.perf_counter()
     arm_case, params = _resolve(case, controller_params, damping, initial)
@@ -439,7 +445,7 @@ def simulate(
         step = unified_step(plant_model) if unified else accuracy_step(plant_model)
     eq = design.equilibrium
     targets = (eq.theta, eq.phi)
-    length = plant_model.length
+    rule = DivergenceRule(float(plant_model.length), (float(eq.theta), float(eq.phi)))
     n = plant_model.n
     z0 = arm_case.initial_state(dynamics)
     name = arm_case.name
@@ -450,7 +456,7 @@ def simulate(
         reasons: list[str] = []
 
         def stop(_t, z):
-            reason = divergence(z, n, length, targets)
+            reason = rule.reason(z, n)
             if reason:
                 reasons.append(reason)
             return reason is not None
@@ -470,21 +476,18 @@ def simulate(
         controller = Controller(design, dt)
         controller.reset(arm_case.initial_theta, arm_case.initial_phi, arm_case.initial_deflection)
         plant_step = min(dt, step)
-        integrator = PlantIntegrator(dynamics, plant_step)
-        count_sub, sub = integrator.steps_for(dt)
-        scheme = integrator.scheme(sub)
+        plant = PlantSimulator(dynamics, z0, plant_step, _plant_actuation(design.params, actuation),
+                               rule)
         count = max(1, int(round(duration / dt)))
         zs = np.empty((count + 1, z0.size))
         us = np.zeros((count + 1, 2))
         modes = np.zeros(count + 1, dtype=np.int8)
         unheld = design.params.variant == LoopVariant.COARSE_UNHELD
         law = design.coarse_law
-        forcing = dynamics.forcing
 
-        def pd_forcing(s):
-            return forcing(s, law(s[0], s[1], s[2], s[3]))
+        def pd_law(s):
+            return law(s[0], s[1], s[2], s[3])
 
-        z = z0.copy()
         switch = None
         reason = None
         last = count
@@ -492,44 +495,28 @@ def simulate(
         t0 = time.perf_counter()
         missed = {int(k) for k in missed_samples if int(k) > 0}
         u, mode, periods = (0.0, 0.0), COARSE, 1
-        # delay_compensated: the plant applies each command actuation_delay after its sample
-        delay_ns = (int(round(design.params.actuation_delay * 1e9))
-                    if design.params.variant == LoopVariant.DELAY_COMPENSATED else 0)
-        dt_ns = int(round(dt * 1e9))
-        in_flight: list[tuple[int, tuple[float, float]]] = []
-        applied = (0.0, 0.0)
         for k in range(count):
-            zs[k] = z
+            zs[k] = plant.z
             if k in missed:  # the plant holds the last command
                 periods += 1
             else:
-                out = controller.update(dynamics.tip_position(z), periods)
+                out = controller.update(plant.tip_position(), periods)
                 periods = 1
                 u, mode = (out.theta_acceleration, out.phi_acceleration), out.mode
                 if out.switched:
                     switch = k * dt
+                plant.submit(u, plant.t, sequence=k)
             us[k] = u
             modes[k] = 1 if mode == FINE else 0
             if unheld and mode == COARSE:
-                for _ in range(count_sub):
-                    z = scheme.step(z, pd_forcing)
-            elif delay_ns:
-                if k not in missed:
-                    in_flight.append((k * dt_ns + delay_ns, u))
-                t, end = k * dt_ns, (k + 1) * dt_ns
-                while t < end:
-                    if in_flight and in_flight[0][0] <= t:
-                        applied = in_flight.pop(0)[1]
-                        continue
-                    stop = min(end, in_flight[0][0]) if in_flight else end
-                    z = integrator.advance(z, applied, (stop - t) * 1e-9)
-                    t = stop
+                running = plant.advance_with_law(dt, pd_law)
             else:
-                z = integrator.advance(z, u, dt)
-            reason = divergence(z, n, length, targets)
-            if reason is not None:
+                running = plant.advance(dt)
+            if not running:
+                reason = plant.divergence["reason"]
                 last = k + 1
                 break
+        z = plant.z
         zs[last] = z
         us[last] = us[last - 1]
         modes[last] = modes[last - 1]
