@@ -66,11 +66,15 @@ class RealtimeStepper:
                        "skipped_steps": 0}
 
     def start(self, now_ns: int | None = None) -> int:
-        """Plant time 0 is now (or ``now_ns``); returns the epoch (ns)."""
+        """Plant time 0 is now (or ``now_ns``); returns the epoch (ns). The counts run on."""
         self.epoch_ns = self.clock() if now_ns is None else int(now_ns)
         self.steps = 0
         self.started = True
         return self.epoch_ns
+
+    def stop(self) -> None:
+        """No more steps until the next :meth:`start` (the counts are kept)."""
+        self.started = False
 
     def resume_at(self, steps: int, now_ns: int | None = None) -> None:
         """Continue with grid index ``steps`` due now (a restart of the stepping: the epoch is

@@ -12,6 +12,7 @@ import gc
 import json
 import os
 import sys
+from collections.abc import MutableMapping
 from typing import Any
 
 import numpy as np
@@ -22,7 +23,8 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from .case import ARM_PARAMETER_DEFAULTS, PLANT_PARAMETER_DEFAULTS
+from .parameters import ARM_SCHEMA, PLANT_ARM_SCHEMA
+from .parameters import TIMING_MODES as TIMING_MODES
 from .schema import ParameterSpec, Schema
 
 #: The discovery range every flexarm executable uses when the environment does not set one:
@@ -30,16 +32,16 @@ from .schema import ParameterSpec, Schema
 DEFAULT_DISCOVERY_RANGE = "LOCALHOST"
 
 
-def default_discovery_range(env: dict[str, str] | None = None) -> str:
+def default_discovery_range(env: MutableMapping[str, str] | None = None) -> str:
     """Set ``ROS_AUTOMATIC_DISCOVERY_RANGE`` to LOCALHOST in ``env`` (``os.environ``) if unset."""
-    env = os.environ if env is None else env
+    if env is None:
+        env = os.environ
     if not env.get("ROS_AUTOMATIC_DISCOVERY_RANGE"):
         env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = DEFAULT_DISCOVERY_RANGE
     return env["ROS_AUTOMATIC_DISCOVERY_RANGE"]
 
 
 FRAME_ID = "world"
-TIMING_MODES = ("lockstep", "realtime")
 REPORT_PREFIX = "FLEXARM_REPORT "
 
 # -- QoS: shared by the nodes, the runner and anything that wants to listen
@@ -61,6 +63,11 @@ REALTIME_SUBSCRIPTION_QOS = QoSProfile(
 STATE_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE)
+#: observer_ready (the start handshake): the observer's latest word reaches a plant that starts
+#: later, and none is lost.
+READY_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: the standard-type mirrors (RViz, PlotJuggler, Foxglove defaults).
 MIRROR_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 CLOCK_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -119,43 +126,22 @@ def declare_schema(node: Node, schema: Schema) -> dict[str, Any]:
     return values
 
 
+def _descriptions(schema: Schema) -> dict[str, str]:
+    return {spec.name: spec.description + (f" ({spec.unit})" if spec.unit else "")
+            for spec in schema}
+
+
 #: The shared (``/**``) case parameters: the arm, the target, the initial state (paper units).
-ARM_PARAMETER_DESCRIPTIONS = {
-    "case": "case name (informational)",
-    "length_in": "flexible beam length l (in)",
-    "outer_radius_in": "tube outer radius r_o (in)",
-    "inner_radius_in": "tube inner radius r_i (in)",
-    "youngs_modulus_pa": "Young's modulus E (Pa)",
-    "density_kg_m3": "material density rho (kg/m^3)",
-    "tip_payload_lbf": "payload weight at the tip (lbf)",
-    "gravity_m_s2": "gravitational acceleration g (m/s^2)",
-    "plant_elements": "beam elements n of the plant model",
-    "target_radius_in": "target tip radius r^t (in)",
-    "target_theta_deg": "target azimuth theta^t (deg)",
-    "target_phi_deg": "target polar angle phi^t (deg, from +z)",
-    "initial_theta_deg": "initial joint angle theta(0) (deg)",
-    "initial_phi_deg": "initial joint angle phi(0) (deg)",
-    "initial_deflection": "initial beam state: 'deflected' (static sag) or 'undeformed'",
-}
-PLANT_PARAMETER_DESCRIPTIONS = {
-    "damping_ratio": "structural damping ratio beta of eq (92); 0 = undamped",
-    "hub_inertia_kg_m2": "hub transverse inertia I_h (kg m^2), joint torques only",
-    "hub_mass_kg": "hub mass m_h (kg), joint torques only",
-    "hub_length_m": "hub length L_h (m), joint torques only",
-}
+ARM_PARAMETER_DESCRIPTIONS = _descriptions(ARM_SCHEMA)
+PLANT_PARAMETER_DESCRIPTIONS = _descriptions(PLANT_ARM_SCHEMA)
 
 
 def declare_arm_parameters(node: Node, extra: dict[str, str] | None = None) -> dict[str, Any]:
-    """Declare the case's arm parameters (read-only: the model is built once) and return them."""
-    values = {}
-    descriptions = dict(ARM_PARAMETER_DESCRIPTIONS)
-    defaults = dict(ARM_PARAMETER_DEFAULTS)
-    if extra:
-        descriptions.update(extra)
-        defaults.update(PLANT_PARAMETER_DEFAULTS)
-    for name, default in defaults.items():
-        values[name] = declare(node, name, default, descriptions[name], read_only=True)
-    return values
+    """Declare the case's arm parameters (read-only: the model is built once) and return them.
+
+    ``extra`` (the plant): also the plant's own arm parameters (damping, hub).
+    """
+    return declare_schema(node, ARM_SCHEMA + PLANT_ARM_SCHEMA if extra else ARM_SCHEMA)
 
 
 def time_msg(stamp_ns: int, msg: Time | None = None) -> Time:
@@ -244,7 +230,7 @@ def spin(node: Node, priority: int = 0) -> None:
 
     executor = EventsExecutor(context=node.context)
     executor.add_node(node)
-    never = Future()
+    never: Future = Future()
     # Everything built so far (numpy, scipy, the models: some 10^5 objects) goes out of the
     # cyclic collector's reach, so that a full collection no longer stalls the loop for ms.
     gc.collect()

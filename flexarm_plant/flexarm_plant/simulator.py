@@ -118,6 +118,8 @@ class ActuationRecord:
         Plant time (s) it took effect or was dropped.
     reason : str
         Why it was dropped (empty otherwise).
+    tag : object
+        Whatever the caller passed to :meth:`PlantSimulator.submit` (e.g. the message).
     """
 
     sequence: int
@@ -128,6 +130,7 @@ class ActuationRecord:
     outcome: str | None = None
     time: float | None = None
     reason: str = ""
+    tag: object = field(default=None, repr=False)
     effective_ns: int = field(default=0, repr=False)
 
 
@@ -228,15 +231,16 @@ class PlantSimulator:
 
     # -- commands
     def submit(self, u, sample_time: float, arrival_time: float | None = None,
-               sequence: int = 0) -> float:
+               sequence: int = 0, tag: object = None) -> float:
         """Queue the command ``u`` computed for the sample at ``sample_time`` (s).
 
         Returns its due time (s) from the actuation model. A due time that has already passed
-        (on the grid: whose grid point has passed) acts at once and counts as late.
+        (on the grid: whose grid point has passed) acts at once and counts as late. ``tag`` is
+        kept in the command's :class:`ActuationRecord`.
         """
         due = float(self.actuation.due(sample_time, arrival_time, sequence))
         record = ActuationRecord(int(sequence), float(sample_time), arrival_time, due,
-                                 (float(u[0]), float(u[1])))
+                                 (float(u[0]), float(u[1])), tag=tag)
         self.counts["submitted"] += 1
         effective = _ns(due)
         if self.grid_ns is not None:

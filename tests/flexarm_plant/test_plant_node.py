@@ -1,4 +1,8 @@
-"""The ``plant`` node in its own process, driven by this test acting as the observer over DDS."""
+"""The ``plant`` node in its own process, driven by this test acting as the observer over DDS.
+
+The harness is a small observer peer: it answers the plant's WAITING state with an
+ObserverReady for the plant's session (the start handshake) and sends commands of that session.
+"""
 
 from __future__ import annotations
 
@@ -39,9 +43,12 @@ def _offline():
 
 
 class Harness:
-    """This test's rclpy node: the observer's side of the plant's topics."""
+    """This test's rclpy node: the observer's side of the plant's topics.
 
-    def __init__(self, context, mode: str):
+    ``ready``: answer the plant's WAITING state with an ObserverReady for its session.
+    """
+
+    def __init__(self, context, mode: str, ready: bool = True):
         import rclpy
         from geometry_msgs.msg import PointStamped
         from rclpy.experimental.events_executor import EventsExecutor
@@ -50,25 +57,51 @@ class Harness:
         from sensor_msgs.msg import JointState
         from visualization_msgs.msg import MarkerArray
 
-        from flexarm_interfaces.msg import JointCommand, PlantState, TipMeasurement
-        from flexarm_plant.ros_support import STATE_QOS, control_qos
+        from flexarm_interfaces.msg import (
+            ActuationEvent,
+            JointCommand,
+            ObserverReady,
+            PlantState,
+            TipMeasurement,
+        )
+        from flexarm_plant.ros_support import READY_QOS, STATE_QOS, control_qos
 
         self.node = rclpy.create_node("plant_test_harness", context=context)
         self.executor = EventsExecutor(context=context)
         self.executor.add_node(self.node)
         self.never = Future()
-        self.received: dict[str, list] = {k: [] for k in
-                                          ("tip", "state", "clock", "joint", "point", "markers")}
+        self.received: dict[str, list] = {
+            k: [] for k in ("tip", "state", "clock", "joint", "point", "markers", "actuation")}
+        self.session = 0  # the plant's session as last seen WAITING
+        self.answer_ready = ready
+        self.ready_sent: set[int] = set()
         qos = control_qos(mode, subscription=True)
         sub = self.node.create_subscription
         sub(TipMeasurement, "tip_measurement", self.received["tip"].append, qos)
-        sub(PlantState, "plant_state", self.received["state"].append, STATE_QOS)
+        sub(PlantState, "plant_state", self._on_state, STATE_QOS)
+        sub(ActuationEvent, "actuation", self.received["actuation"].append, STATE_QOS)
         sub(Clock, "clock", self.received["clock"].append, 10)
         sub(JointState, "joint_states", self.received["joint"].append, 10)
         sub(PointStamped, "tip_point", self.received["point"].append, 10)
         sub(MarkerArray, "arm_markers", self.received["markers"].append, 10)
         self.commands = self.node.create_publisher(JointCommand, "joint_command", control_qos(mode))
+        self.ready_pub = self.node.create_publisher(ObserverReady, "observer_ready", READY_QOS)
         self.JointCommand = JointCommand
+        self.ObserverReady = ObserverReady
+        self.WAITING = PlantState.STATUS_WAITING
+
+    def _on_state(self, msg) -> None:
+        self.received["state"].append(msg)
+        self.session = msg.session
+        if msg.status == self.WAITING:
+            if self.answer_ready and msg.session not in self.ready_sent:
+                self.send_ready(msg.session, msg.sequence)
+
+    def send_ready(self, session: int, state_sequence: int = 0, ready: bool = True) -> None:
+        self.ready_sent.add(session)
+        self.ready_pub.publish(self.ObserverReady(
+            session=session, ready=ready, plant_state_sequence=state_sequence, plant_time=0.0,
+            sample_period=DT, loop_variant="standard"))
 
     def spin_until(self, condition, timeout: float, child=None) -> None:
         deadline = time.monotonic() + timeout
@@ -78,8 +111,9 @@ class Harness:
             assert time.monotonic() < deadline, "timed out"
             self.executor.spin_until_future_complete(self.never, timeout_sec=0.02)
 
-    def command(self, seq, measurement, u, dt=DT, slide=None):
+    def command(self, seq, measurement, u, dt=DT, slide=None, session=None):
         msg = self.JointCommand(sequence=seq, measurement_sequence=measurement.sequence,
+                                session=self.session if session is None else session,
                                 measurement_stamp=measurement.header.stamp,
                                 theta_acceleration=float(u[0]), phi_acceleration=float(u[1]),
                                 slide=slide, sample_period=dt)
@@ -112,7 +146,12 @@ def test_lockstep_protocol_mirrors_reset(spawn, rclpy_context, tmp_path):
     h = Harness(rclpy_context, "lockstep")
     try:
         tips, states = h.received["tip"], h.received["state"]
-        h.spin_until(lambda: tips, 60.0, child)  # it starts once this harness has matched
+        h.spin_until(lambda: tips, 60.0, child)  # it starts once this harness said it is ready
+        waiting = [s for s in states if s.status == s.STATUS_WAITING]
+        assert waiting and waiting[0].session == h.session != 0 and waiting[0].time == 0.0
+        assert "observer ready" in waiting[0].reason
+        session = h.session
+        h.command(99, tips[0], (9.0, 9.0), slide=slide, session=session ^ 1)  # not its session
         z = case.initial_state(dynamics)
         controls = [(1.0, -2.0), (0.5, 0.25), (float("nan"), 1.0), (-3.0, 4.0), (0.0, 0.0),
                     (2.0, 2.0), (1e-3, -1e-3), (7.0, -7.0)]
@@ -167,12 +206,38 @@ def test_lockstep_protocol_mirrors_reset(spawn, rclpy_context, tmp_path):
         h.executor.spin_until_future_complete(future, timeout_sec=20.0)
         assert future.result().success, future.result().message
         h.spin_until(lambda: states[-1].theta == case.initial_theta, 10.0, child)
+        assert h.session != session  # a new session, announced WAITING at t = 0
+        assert any(s.status == s.STATUS_WAITING and s.session == h.session and s.time == 0.0
+                   for s in states)
+        h.spin_until(lambda: len(tips) > len(controls), 10.0, child)  # ready again: runs
+        new = tips[len(controls)]
+        assert new.sequence == len(controls)  # the plant clock runs on over the reset
+        assert new.header.stamp.sec * 10**9 + new.header.stamp.nanosec == \
+            round(len(controls) * DT * 1e9)
+
+        # one ActuationEvent per received command, stamped with the instant it took effect
+        events = h.received["actuation"]
+        h.spin_until(lambda: len(events) >= len(controls) + 1, 10.0, child)
+        foreign = [e for e in events if e.reason == "foreign session"]
+        assert len(foreign) == 1 and foreign[0].outcome == foreign[0].OUTCOME_DROPPED
+        assert foreign[0].command_sequence == 99
+        mine = sorted((e for e in events if e.reason != "foreign session"),
+                      key=lambda e: e.command_sequence)
+        assert [e.command_sequence for e in mine] == list(range(len(controls)))
+        for k, (e, u) in enumerate(zip(mine, controls)):
+            assert e.session == session
+            if math.isfinite(u[0]):
+                assert e.outcome == e.OUTCOME_APPLIED and e.reason == ""
+                assert (e.theta_acceleration, e.phi_acceleration) == u
+                assert e.header.stamp.sec * 10**9 + e.header.stamp.nanosec == round(k * DT * 1e9)
+            else:
+                assert e.outcome == e.OUTCOME_DROPPED and e.reason == "non-finite acceleration"
     finally:
         h.close()
     assert child.stop() is not None
     report = _report(child)
-    assert report["dropped_commands"] == 1
-    assert report["drop_reasons"] == {"non-finite acceleration": 1}
+    assert report["dropped_commands"] == 2 and report["foreign_commands"] == 1
+    assert report["drop_reasons"] == {"non-finite acceleration": 1, "foreign session": 1}
     assert report["samples"] == len(controls)
     assert report["resets"] == 1
 
@@ -262,11 +327,25 @@ def test_realtime_grid_actuation_and_parameters(spawn, rclpy_context, tmp_path):
             h.executor.spin_until_future_complete(future, timeout_sec=10.0)
             return future.result().results[0]
 
-        assert set_("divergence_fraction", 1.5).successful
-        refused = set_("divergence_fraction", -1.0)
+        assert set_("mirror_rate_hz", 10.0).successful
+        refused = set_("mirror_rate_hz", -1.0)
         assert not refused.successful and "out of range" in refused.reason
-        refused = set_("timing_mode", "lockstep")
-        assert not refused.successful and "read-only" in refused.reason
+        for name, value in (("timing_mode", "lockstep"), ("divergence_fraction", 100.0),
+                            ("joint_limit_deg", 3600.0), ("joint_error_limit_deg", 3600.0)):
+            refused = set_(name, value)  # the safety limits cannot be widened at runtime
+            assert not refused.successful and "read-only" in refused.reason, name
+
+        # a command answering no measurement of this plant is dropped and reported
+        forged = type(m)(sequence=m.sequence)
+        forged.header.stamp.sec = m.header.stamp.sec + 2  # stamped 2 s ahead
+        h.command(42, forged, (9.0, 9.0), dt=0.004, slide=slide)
+        events = h.received["actuation"]
+        h.spin_until(lambda: any(e.command_sequence == 42 for e in events), 10.0, child)
+        event = next(e for e in events if e.command_sequence == 42)
+        assert event.outcome == event.OUTCOME_DROPPED
+        assert event.reason == "not a measurement of this plant"
+        applied = next(e for e in events if e.command_sequence == 41)
+        assert applied.outcome in (applied.OUTCOME_APPLIED, applied.OUTCOME_LATE)
         count = len(tips)
         h.spin_until(lambda: len(tips) > count + 50, 10.0, child)  # still running
     finally:
@@ -274,7 +353,8 @@ def test_realtime_grid_actuation_and_parameters(spawn, rclpy_context, tmp_path):
     assert child.stop() == 0, child.output()
     report = _report(child)
     assert report["timing_mode"] == "realtime" and report["status"] == "running"
-    assert report["commands"] >= 1
+    assert report["commands"] == 1
+    assert report["drop_reasons"] == {"not a measurement of this plant": 1}
 
 
 @pytest.mark.integration
@@ -288,7 +368,7 @@ def test_start_on_request_holds_until_the_start_service(spawn, rclpy_context, tm
 
     child = _start_plant(spawn, tmp_path, timing_mode="realtime", start_on_request=True,
                          min_state_subscribers=2)
-    h = Harness(rclpy_context, "realtime")  # one plant_state subscriber: one short of 2
+    h = Harness(rclpy_context, "realtime", ready=False)  # one plant_state subscriber of 2
     client = h.node.create_client(Trigger, "/plant/start")
 
     def call():
@@ -298,7 +378,14 @@ def test_start_on_request_holds_until_the_start_service(spawn, rclpy_context, tm
 
     try:
         h.spin_until(client.service_is_ready, 60.0, child)
-        h.spin_until(lambda: h.commands.get_subscription_count() > 0, 30.0, child)
+        h.spin_until(lambda: h.commands.get_subscription_count() > 0 and h.session, 30.0, child)
+        refused = call()
+        assert not refused.success and "observer ready for session" in refused.message
+        h.send_ready(h.session ^ 1)  # another session's observer does not count
+        h.executor.spin_until_future_complete(h.never, timeout_sec=0.3)
+        assert "observer ready for session" in call().message
+        h.send_ready(h.session)
+        h.spin_until(lambda: "plant_state has" in call().message, 10.0, child)
         refused = call()
         assert not refused.success and "plant_state has 1 of 2 subscribers" in refused.message
         h.executor.spin_until_future_complete(h.never, timeout_sec=0.5)
@@ -316,3 +403,56 @@ def test_start_on_request_holds_until_the_start_service(spawn, rclpy_context, tm
         h.node.destroy_client(client)
         h.close()
     assert child.stop() == 0, child.output()
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(180)
+def test_lockstep_with_the_controller_equals_the_offline_loop(spawn, rclpy_context, tmp_path):
+    """The paper's controller answering each measurement over DDS: the plant ends where the
+    offline simulate ends (same simulator, same operations)."""
+    from dataclasses import replace
+
+    from flexarm_observer.controller import Controller, ControllerDesign
+    from flexarm_observer.simulation import load_case, simulate
+
+    dt, duration = 0.004, 3.0
+    arm_case, params = load_case("fig8")
+    params = replace(params, sample_period=dt, unified=False)
+    design = ControllerDesign.from_case(arm_case, params)
+    offline = simulate(arm_case, controller_params=params, sample_period=dt, duration=duration,
+                       design=design)
+    controller = Controller(design, dt)
+    controller.reset(arm_case.initial_theta, arm_case.initial_phi, arm_case.initial_deflection)
+    slide = design.equilibrium.slide
+    child = _start_plant(spawn, tmp_path, timing_mode="lockstep", stop_time=duration)
+    h = Harness(rclpy_context, "lockstep")
+    try:
+        tips, states = h.received["tip"], h.received["state"]
+        answered = 0
+        deadline = time.monotonic() + 150.0
+        while not (states and states[-1].status == states[-1].STATUS_HOLD and answered):
+            assert time.monotonic() < deadline, "timed out"
+            assert child.poll() is None, child.output()
+            while answered < len(tips):
+                m = tips[answered]
+                p = m.tip_position
+                out = controller.update((p.x, p.y, p.z))
+                h.command(answered, m, (out.theta_acceleration, out.phi_acceleration), dt=dt,
+                          slide=slide)
+                answered += 1
+            h.executor.spin_until_future_complete(h.never, timeout_sec=0.01)
+        final = states[-1]
+    finally:
+        h.close()
+    assert child.stop() == 0, child.output()
+    assert answered == len(offline.t) - 1 == round(duration / dt)
+    assert offline.switch_time_s is not None  # coarse, the switch and fine control covered
+    got = np.array([final.theta, final.phi, final.theta_dot, final.phi_dot])
+    want = np.array([offline.theta[-1], offline.phi[-1], offline.theta_dot[-1],
+                     offline.phi_dot[-1]])
+    print(f"\nlockstep vs offline after {duration} s: max |diff| {np.abs(got - want).max():.3g}")
+    assert np.abs(got - want).max() <= 1e-9
+    tip = np.array([final.tip_position.x, final.tip_position.y, final.tip_position.z])
+    assert np.abs(tip - offline.tip[-1]).max() <= 1e-9
+    report = _report(child)
+    assert report["samples"] == answered and report["dropped_commands"] == 0
