@@ -13,7 +13,11 @@ plant node and the realtime plant node all drive a :class:`PlantSimulator`:
   an older sample than the one in force is dropped as superseded (a link that reorders).
 * After each advance (offline, lockstep) or each grid step (realtime) the
   :class:`DivergenceRule` is checked; a diverged simulator keeps its last finite state and
-  integrates no further.
+  integrates no further, unless it is told to :meth:`~PlantSimulator.brake`.
+* :meth:`PlantSimulator.brake` is the safe action: the submitted commands are set aside and
+  both joints are brought to rest with a bounded deceleration
+  (:func:`~.safety.brake_command`, recomputed every integration step); while braking only a
+  non-finite state stops the integration.
 
 Times: the simulator keeps its plant time both as a float ``t`` (s) and as integer nanoseconds
 ``t_ns``; due instants are ordered on nanoseconds. :meth:`advance` of a span in which no command
@@ -34,6 +38,7 @@ import numpy as np
 from .actuation import ActuationModel, ZeroOrderHold
 from .dynamics import ArmDynamics
 from .integrator import PlantIntegrator
+from .safety import brake_command
 
 #: Outcomes of a submitted command (the ``ActuationEvent.OUTCOME_*`` of the node, by name).
 APPLIED, LATE, DROPPED = "applied", "late", "dropped"
@@ -171,6 +176,8 @@ class PlantSimulator:
         The record of the command in force.
     divergence : dict or None
         ``{"time_s", "reason"}`` once diverged.
+    braking : float or None
+        The brake's deceleration bound (rad/s^2) while braking.
     counts : dict
         ``submitted``, ``applied``, ``late``, ``superseded``, ``grid_steps``.
     """
@@ -206,6 +213,9 @@ class PlantSimulator:
         self.u: tuple[float, float] = (0.0, 0.0)
         self.command: ActuationRecord | None = None
         self.divergence: dict | None = None
+        self.stopped = False
+        self.braking: float | None = None
+        self._brake_reason = "braking"
         self._queue: list[tuple[int, int, ActuationRecord]] = []
         self._order = itertools.count()
         self._records: list[ActuationRecord] = []
@@ -215,6 +225,31 @@ class PlantSimulator:
     @property
     def diverged(self) -> bool:
         return self.divergence is not None
+
+    @property
+    def at_rest(self) -> bool:
+        """Both joint rates are (numerically) zero."""
+        return abs(self.z[2]) <= 1e-9 and abs(self.z[3]) <= 1e-9
+
+    def brake(self, deceleration: float, reason: str = "braking") -> None:
+        """Bring both joints to rest with at most ``deceleration`` (rad/s^2) and hold them;
+        the queued commands are dropped with ``reason`` and new ones refused until
+        :meth:`release_brake`. Integration goes on after a divergence (only a non-finite
+        state stops it)."""
+        deceleration = float(deceleration)
+        if not (math.isfinite(deceleration) and deceleration > 0.0):
+            raise ValueError(f"brake deceleration must be positive, got {deceleration!r}")
+        self.braking = deceleration
+        self._brake_reason = reason
+        while self._queue:
+            self._finish(self._queue.pop(0)[2], DROPPED, reason)
+        self.stopped = not np.all(np.isfinite(self.z))
+
+    def release_brake(self) -> None:
+        """Commands act again; until the next one arrives the joints are not driven (u = 0)."""
+        self.braking = None
+        self.u = (0.0, 0.0)
+        self.command = None
 
     @property
     def pending(self) -> int:
@@ -242,6 +277,9 @@ class PlantSimulator:
         record = ActuationRecord(int(sequence), float(sample_time), arrival_time, due,
                                  (float(u[0]), float(u[1])), tag=tag)
         self.counts["submitted"] += 1
+        if self.braking is not None:
+            self._finish(record, DROPPED, self._brake_reason)
+            return due
         effective = _ns(due)
         if self.grid_ns is not None:
             effective = -(-effective // self.grid_ns) * self.grid_ns
@@ -293,12 +331,14 @@ class PlantSimulator:
             raise ValueError(f"duration must be finite and >= 0, got {duration!r}")
         if self.grid_ns is not None:
             return self.advance_to_ns(self.t_ns + _ns(duration))
-        if self.divergence is not None:
+        if self.stopped:
             return False
         end = self.t + duration
         end_ns = _ns(end)
         self._apply_due()
-        if not self._queue or self._queue[0][0] >= end_ns:
+        if self.braking is not None:
+            z = self._integrate_braking(duration)
+        elif not self._queue or self._queue[0][0] >= end_ns:
             z = self._integrate(self.z, self.u, duration)
         else:
             z = self._integrate_pieces(end_ns)
@@ -314,7 +354,7 @@ class PlantSimulator:
 
     def advance_to_ns(self, t_ns: int) -> bool:
         """:meth:`advance_to` in integer nanoseconds; False once diverged."""
-        if self.divergence is not None:
+        if self.stopped:
             return False
         t_ns = int(t_ns)
         if t_ns <= self.t_ns:
@@ -322,7 +362,10 @@ class PlantSimulator:
             return True
         grid = self.grid_ns
         if grid is None:
-            z = self._integrate_pieces(t_ns)
+            if self.braking is not None:
+                z = self._integrate_braking((t_ns - self.t_ns) * 1e-9)
+            else:
+                z = self._integrate_pieces(t_ns)
             self.t_ns, self.t = t_ns, t_ns * 1e-9
             ok = self._check(z)
             if ok:
@@ -331,6 +374,8 @@ class PlantSimulator:
         h = grid * 1e-9
         while self.t_ns + grid <= t_ns:
             self._apply_due()
+            if self.braking is not None:
+                self.u = brake_command(self.z[2], self.z[3], self.braking, h)
             z = self._integrate(self.z, self.u, h)
             self.counts["grid_steps"] += 1
             self.t_ns += grid
@@ -345,7 +390,7 @@ class PlantSimulator:
         """Integrate ``duration`` seconds under the state feedback ``u = law(z)`` acting
         continuously inside the integrator (a plant that evaluates the control law itself);
         the submitted commands are not used. False once diverged."""
-        if self.divergence is not None:
+        if self.stopped:
             return False
         integrator = self.integrator
         count, h = integrator.steps_for(duration)
@@ -368,6 +413,15 @@ class PlantSimulator:
     def _integrate(self, z: np.ndarray, u: tuple[float, float], duration: float) -> np.ndarray:
         return self.integrator.advance(z, u, duration)
 
+    def _integrate_braking(self, duration: float) -> np.ndarray:
+        """The state after ``duration`` s of braking, the brake recomputed every step."""
+        count, h = self.integrator.steps_for(duration)
+        z = self.z
+        for _ in range(count):
+            self.u = brake_command(z[2], z[3], self.braking or 0.0, h)
+            z = self._integrate(z, self.u, h)
+        return z
+
     def _integrate_pieces(self, end_ns: int) -> np.ndarray:
         """The state at ``end_ns``, switching at each due instant from ``t_ns`` on (exact, ns).
 
@@ -386,10 +440,16 @@ class PlantSimulator:
 
     def _check(self, z: np.ndarray) -> bool:
         """Take ``z`` as the state unless it diverged (a non-finite one is never taken)."""
-        reason = self.rule.reason(z, self.n)
-        if reason is None or np.all(np.isfinite(z)):
+        finite = bool(np.all(np.isfinite(z)))
+        if self.braking is not None:  # the brake holds a diverged arm: only inf/NaN stop it
+            reason = None if finite else "non-finite state"
+        else:
+            reason = self.rule.reason(z, self.n)
+        if finite:
             self.z = z
         if reason is None:
             return True
-        self.divergence = {"time_s": self.t, "reason": reason}
+        if self.divergence is None:
+            self.divergence = {"time_s": self.t, "reason": reason}
+        self.stopped = True
         return False
