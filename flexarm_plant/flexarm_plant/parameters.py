@@ -92,6 +92,18 @@ PLANT_NODE_SCHEMA = Schema([
     _spec("joint_error_limit_deg", 90.0,
           "divergence when theta or phi is further than this from its final value "
           "(theta^f, phi^f)", "deg", (1.0, 3600.0), to_si=math.radians),
+    _spec("joint_acceleration_limit", 5000.0,
+          "commanded joint accelerations beyond this magnitude are clamped (and counted); "
+          "converging runs stay below 720 (Fig 8 at 4-10 ms)", "rad/s^2", (1.0, 1.0e7)),
+    _spec("command_watchdog_timeout", 0.0,
+          "realtime: no valid command for this long -> the plant brakes and faults; 0 = the "
+          "actuation delay plus 3 sample periods of the ready observer", "s", (0.0, 60.0)),
+    _spec("brake_deceleration", 20.0,
+          "the safe action: both joints brought to rest with at most this deceleration",
+          "rad/s^2", (0.1, 1.0e4)),
+    _spec("command_due_margin", 0.002,
+          "realtime: a command due later than now + actuation_delay + this is refused "
+          "(its measurement stamp lies in the future)", "s", (0.0, 1.0)),
     _spec("slide_tolerance_m", 1e-6,
           "a command whose slide differs from the arm's slide d (the case's static solution) "
           "by more than this is malformed and dropped", "m", (0.0, 100.0)),
@@ -144,6 +156,10 @@ class PlantConfig:
     divergence_fraction: float = 2.0
     joint_limit: float = math.pi
     joint_error_limit: float = math.radians(90.0)
+    joint_acceleration_limit: float = 5000.0
+    command_watchdog_timeout: float = 0.0
+    brake_deceleration: float = 20.0
+    command_due_margin: float = 0.002
     slide_tolerance_m: float = 1e-6
     mirror_rate_hz: float = 30.0
     stop_time: float = 0.0

@@ -21,9 +21,24 @@ Start handshake
     and command publisher are matched, ``min_state_subscribers`` holds and, with
     ``start_on_request``, ``~/start`` was called. Commands of another session are dropped,
     counted and reported on ``actuation`` (reason "foreign session").
+Safety (realtime; :mod:`.safety`)
+    A command watchdog: no valid command for ``command_watchdog_timeout`` (default: the
+    actuation delay plus 3 sample periods; the first after a start within 0.5 s) -> FAULT:
+    both joints braked to rest with at most ``brake_deceleration``, an error logged, the
+    state published with the reason. It is checked once per wake-up at the previous
+    wake-up's instant, up to which the node has read every command that arrived, so a stall
+    of the plant's own process is not taken for a silent observer. A divergence
+    brakes the arm the same way (after one DIVERGED state). Accelerations beyond
+    ``joint_acceleration_limit`` are clamped (outcome CLAMPED); a command must answer a
+    measurement this plant published, and its due time must lie within
+    [now - watchdog timeout, now + actuation_delay + command_due_margin]. The run resumes only
+    through ``~/rearm`` and then a ready observer of the new session.
 Services
     ``~/reset`` (flexarm_interfaces/srv/Reset): back to the initial state at t = 0 with a new
     session, status WAITING (the observer re-synchronises).
+    ``~/rearm`` (std_srvs/srv/Trigger): after a FAULT with the joints at rest: a new session,
+    status WAITING at the current plant time (the arm held at rest) until its observer is
+    ready; refused with the reason otherwise (still braking, diverged, not in FAULT).
     ``~/start`` (std_srvs/srv/Trigger): with ``start_on_request``, the run starts when this is
     called and the start conditions hold; refused with the reason otherwise.
 Timing modes (parameter ``timing_mode``, read-only)
@@ -92,6 +107,7 @@ from .ros_support import (
     time_msg,
     time_ns,
 )
+from .safety import CommandWatchdog, InputLimits, default_watchdog_timeout
 from .schema import ParameterError
 from .simulator import APPLIED, LATE, ActuationRecord, DivergenceRule, PlantSimulator
 
@@ -100,6 +116,11 @@ STATUS_NAMES = {PlantState.STATUS_RUNNING: "running", PlantState.STATUS_DIVERGED
                 PlantState.STATUS_HOLD: "hold", PlantState.STATUS_WAITING: "waiting",
                 PlantState.STATUS_FAULT: "fault"}
 OUTCOMES = {APPLIED: ActuationEvent.OUTCOME_APPLIED, LATE: ActuationEvent.OUTCOME_LATE}
+#: The sample period assumed by the default watchdog timeout when the observer gives none (s).
+FALLBACK_SAMPLE_PERIOD = 0.01
+#: The first command after a start may take this long (s; at least the watchdog timeout):
+#: the observer's first sample includes its first-call costs.
+FIRST_COMMAND_GRACE = 0.5
 #: Published measurements remembered (sequence -> stamp, plant time) to place commands.
 MEASUREMENT_MEMORY = 4096
 
@@ -157,6 +178,12 @@ class PlantNode(Node):
             self._measurement_every = max(1, int(round(period * 1e9 / self._step_ns)))
             self._state_every = max(1, int(round(1e9 / config.state_rate_hz / self._step_ns)))
         self._max_step = max_step
+        self._limits = InputLimits(config.joint_acceleration_limit,
+                                   config.actuation_delay if self._stepper is not None else 0.0,
+                                   config.command_due_margin)
+        self._watchdog = CommandWatchdog(config.command_watchdog_timeout or 1.0)
+        self._fault: dict | None = None
+        self._read_until = 0.0  # realtime: plant time up to which every command was read
         self._target = np.asarray(self._case.target.cartesian, dtype=float)
 
         # run state
@@ -185,6 +212,7 @@ class PlantNode(Node):
         self._counts = {"commands": 0, "dropped_commands": 0, "stale_commands": 0,
                         "late_commands": 0, "superseded_commands": 0,
                         "foreign_commands": 0, "resent_measurements": 0, "measurements": 0,
+                        "clamped_commands": 0, "faults": 0, "rearms": 0,
                         "resets": 0, "late_steps": 0, "max_catch_up_steps": 0, "overruns": 0,
                         "skipped_steps": 0}
         self._drop_reasons: dict[str, int] = {}
@@ -208,6 +236,7 @@ class PlantNode(Node):
             ObserverReady, "observer_ready", self._on_ready, READY_QOS)
         self.create_service(Reset, "~/reset", self._on_reset)
         self.create_service(Trigger, "~/start", self._on_start)
+        self.create_service(Trigger, "~/rearm", self._on_rearm)
 
         # preallocated messages (filled in place each sample)
         self._tip_msg = TipMeasurement()
@@ -280,6 +309,8 @@ class PlantNode(Node):
         elif self._ready is not None:
             self._ready = None
             self.get_logger().warning(f"the observer withdrew from session {self._session}")
+            if self._status == PlantState.STATUS_RUNNING and self._stepper is not None:
+                self._enter_fault("the observer withdrew (ObserverReady.ready = False)")
 
     def _on_start(self, request: Trigger.Request, response: Trigger.Response):
         if self._started:
@@ -298,7 +329,7 @@ class PlantNode(Node):
         return response
 
     def _check_start(self) -> None:
-        if self._started:
+        if self._started or self._status != PlantState.STATUS_WAITING:
             return
         waiting = self._waiting_for()
         if waiting is None and self._config.start_on_request and not self._start_requested:
@@ -327,16 +358,30 @@ class PlantNode(Node):
         else:
             stepper = self._stepper
             assert stepper is not None
-            # the timer first, so that its ticks fall just after the grid instants
-            if self._step_timer is None:
-                self._step_timer = self.create_timer(
-                    self._step_ns * 1e-9, self._on_step_timer, clock=self._steady)
+            if stepper.started:  # re-armed: the braked arm runs on from where it is
+                self._sim.release_brake()
             else:
-                self._step_timer.reset()
-            self._base_ns = stepper.start(time.time_ns())
+                # the timer first, so that its ticks fall just after the grid instants
+                if self._step_timer is None:
+                    self._step_timer = self.create_timer(
+                        self._step_ns * 1e-9, self._on_step_timer, clock=self._steady)
+                else:
+                    self._step_timer.reset()
+                self._base_ns = stepper.start(time.time_ns())
+            self._watchdog.arm(self._sim.t, self._watchdog_timeout(), FIRST_COMMAND_GRACE)
+            self._read_until = self._sim.t
             self._publish_measurement()
             self._publish_state()
             self._publish_mirrors(force=True)
+
+    def _watchdog_timeout(self) -> float:
+        if self._config.command_watchdog_timeout > 0.0:
+            return self._config.command_watchdog_timeout
+        ready = self._ready
+        period = ready.sample_period if ready is not None else 0.0
+        if not (math.isfinite(period) and period > 0.0):
+            period = FALLBACK_SAMPLE_PERIOD
+        return default_watchdog_timeout(self._config.actuation_delay, period)
 
     # -- commands
     def _on_command(self, msg: JointCommand) -> None:
@@ -359,6 +404,9 @@ class PlantNode(Node):
             self._counts["stale_commands"] += 1
             self._drop(msg, "not the awaited measurement", received, count=False)
             return
+        if time_ns(msg.measurement_stamp) != self._measurements[msg.measurement_sequence][0]:
+            self._drop(msg, "not a measurement of this plant", received)
+            return
         self._awaiting = None
         sim = self._sim
         reason = self._malformed(msg)
@@ -366,9 +414,10 @@ class PlantNode(Node):
         if reason is None and not (math.isfinite(dt) and dt > 0.0):
             reason = "sample period"
         if reason is None:
-            sim.submit((msg.theta_acceleration, msg.phi_acceleration), sim.t,
-                       arrival_time=sim.t, sequence=msg.sequence,
-                       tag=(msg, self._arrival_stamp(received)))
+            screened = self._limits.screen((msg.theta_acceleration, msg.phi_acceleration),
+                                           sim.t, sim.t)
+            sim.submit(screened.u, sim.t, arrival_time=sim.t, sequence=msg.sequence,
+                       tag=(msg, self._arrival_stamp(received), screened.clamped))
             self._last_dt = dt
         elif self._last_dt <= 0.0:  # nothing valid to hold yet: ask again
             self._drop(msg, reason, received)
@@ -420,9 +469,20 @@ class PlantNode(Node):
         latency = self._command_latency
         latency[self._command_count % len(latency)] = received - measured_ns
         self._command_count += 1
-        self._sim.submit((msg.theta_acceleration, msg.phi_acceleration), known[1] * 1e-9,
-                         arrival_time=stepper.plant_ns(received) * 1e-9, sequence=msg.sequence,
-                         tag=(msg, received))
+        sim = self._sim
+        sample_time = known[1] * 1e-9
+        arrival = stepper.plant_ns(received) * 1e-9
+        due = sim.actuation.due(sample_time, arrival, msg.sequence)
+        screened = self._limits.screen((msg.theta_acceleration, msg.phi_acceleration), due,
+                                       arrival)
+        if screened.refused is None and due < arrival - self._watchdog.timeout:
+            screened = type(screened)(screened.u, refused=f"stale: due {arrival - due:.4g} s ago")
+        if screened.refused is not None:
+            self._drop(msg, screened.refused, received)
+            return
+        self._watchdog.feed(arrival)
+        sim.submit(screened.u, sample_time, arrival_time=arrival, sequence=msg.sequence,
+                   tag=(msg, received, screened.clamped))
         self._publish_records()
 
     def _malformed(self, msg: JointCommand) -> str | None:
@@ -447,13 +507,18 @@ class PlantNode(Node):
 
     # -- realtime stepping
     def _on_step_timer(self) -> None:
-        if self._status == PlantState.STATUS_RUNNING:
+        if self._stepper is not None and self._stepper.started and not self._finished:
             self._catch_up(time.time_ns())
 
     def _catch_up(self, now_ns: int) -> None:
         """Integrate the grid steps due at ``now_ns``, publishing what falls due."""
         stepper = self._stepper
         assert stepper is not None
+        if self._status == PlantState.STATUS_RUNNING and self._watchdog.expired(self._read_until):
+            self._enter_fault(f"watchdog: no valid command for "
+                              f"{self._watchdog.silence(self._read_until):.4g} s (timeout "
+                              f"{self._watchdog.timeout:g} s)")
+        self._read_until = max(self._read_until, stepper.plant_ns(now_ns) * 1e-9)
         steps = stepper.take(now_ns)
         if steps <= 0:
             return
@@ -462,15 +527,21 @@ class PlantNode(Node):
         for _ in range(steps):
             running = sim.advance_to_ns(sim.t_ns + grid)
             self._samples += 1
-            if not running:
-                self._publish_records()
-                self._diverged()
-                return
             self._publish_records()
+            if not running:
+                if sim.braking is None:
+                    self._diverged()
+                else:  # braked, yet the state went non-finite: nothing more to integrate
+                    self._tip = sim.tip_position()
+                    self._finished = True
+                    self._cancel_loop()
+                    self._publish_state()
+                return
+            active = self._status == PlantState.STATUS_RUNNING
             k = sim.t_ns // grid
             if k % self._measurement_every == 0 or k % self._state_every == 0:
                 self._tip = sim.tip_position()
-            if k % self._measurement_every == 0:
+            if active and k % self._measurement_every == 0:
                 self._publish_measurement()
             if k % self._state_every == 0:
                 self._publish_state()
@@ -487,16 +558,72 @@ class PlantNode(Node):
         self._wall_end = time.perf_counter()
         self._divergence = {**(sim.divergence or {}), "sample": self._samples}
         self._reason = f"diverged: {self._divergence.get('reason')}"
-        self._cancel_loop()
+        if self._stepper is None:  # lockstep: stop there, as the offline loop does
+            self._cancel_loop()
+            self.get_logger().error(f"DIVERGED at t = {sim.t:.4f} s: "
+                                    f"{self._divergence.get('reason')}; integration stopped")
+            self._publish_state()  # the last finite state
+            return
         self.get_logger().error(f"DIVERGED at t = {sim.t:.4f} s: "
-                                f"{self._divergence.get('reason')}; integration stopped")
-        self._publish_state()  # the last finite state
+                                f"{self._divergence.get('reason')}; braking")
+        self._publish_state()  # the last state before the brake
+        self._enter_fault(self._reason)
+
+    def _enter_fault(self, reason: str) -> None:
+        """The safe action (realtime): brake to rest, status FAULT with ``reason``, wait for
+        ``~/rearm``."""
+        sim = self._sim
+        sim.brake(self._config.brake_deceleration, reason)
+        self._publish_records()
+        self._watchdog.disarm()
+        self._status = PlantState.STATUS_FAULT
+        self._reason = reason
+        self._awaiting = None
+        self._fault = {"time_s": sim.t, "reason": reason}
+        self._counts["faults"] += 1
+        if self._wall_end == 0.0:
+            self._wall_end = time.perf_counter()
+        self.get_logger().error(
+            f"FAULT at t = {sim.t:.4f} s: {reason}; braking both joints to rest (at most "
+            f"{self._config.brake_deceleration:g} rad/s^2); ~/rearm to resume")
+        self._publish_state()
+
+    def _on_rearm(self, request: Trigger.Request, response: Trigger.Response):
+        sim = self._sim
+        response.success = False
+        if self._status != PlantState.STATUS_FAULT:
+            response.message = (f"not re-armed: the plant is "
+                                f"{STATUS_NAMES.get(self._status, self._status)}, not in FAULT")
+        elif self._divergence is not None:
+            response.message = "not re-armed: the arm diverged; ~/reset starts again"
+        elif self._finished:
+            response.message = "not re-armed: the stop time has passed"
+        elif not sim.at_rest:
+            response.message = (f"not re-armed: still braking (joint rates "
+                                f"{sim.z[2]:.3g}, {sim.z[3]:.3g} rad/s)")
+        else:
+            previous = self._session
+            self._session = new_session()
+            self._ready = None
+            self._started = False
+            self._status = PlantState.STATUS_WAITING
+            self._reason = f"waiting for an observer ready for session {self._session}"
+            self._counts["rearms"] += 1
+            self._start_timer.reset()
+            self._publish_state()
+            response.success = True
+            response.message = (f"re-armed at t = {sim.t:.6g} s: session {previous} -> "
+                                f"{self._session}, waiting for its observer")
+            self.get_logger().info(response.message)
+        return response
 
     def _finish(self) -> None:
-        self._status = PlantState.STATUS_HOLD
         self._finished = True
-        self._reason = f"stop time {self._stop_time:g} s reached"
-        self._wall_end = time.perf_counter()
+        if self._status != PlantState.STATUS_FAULT:  # a fault stays reported to the end
+            self._status = PlantState.STATUS_HOLD
+            self._reason = f"stop time {self._stop_time:g} s reached"
+        if self._wall_end == 0.0:
+            self._wall_end = time.perf_counter()
         self._cancel_loop()
         self._publish_state()
         self._publish_mirrors(force=True)
@@ -557,10 +684,18 @@ class PlantNode(Node):
         sim = self._sim
         for record in sim.pop_records():
             self._count_record(record)
-            msg, received = record.tag if isinstance(record.tag, tuple) else (None, 0)
+            msg, received, clamped = (record.tag if isinstance(record.tag, tuple)
+                                      else (None, 0, False))
             stamp = self._record_stamp(record)
             outcome = OUTCOMES.get(record.outcome or "", ActuationEvent.OUTCOME_DROPPED)
-            self._publish_event(msg, stamp, received, record.u, outcome, record.reason)
+            reason = record.reason
+            if clamped and outcome != ActuationEvent.OUTCOME_DROPPED:
+                self._counts["clamped_commands"] += 1
+                late = " (late)" if outcome == ActuationEvent.OUTCOME_LATE else ""
+                outcome = ActuationEvent.OUTCOME_CLAMPED
+                reason = (f"clamped to +-{self._config.joint_acceleration_limit:g} "
+                          f"rad/s^2{late}")
+            self._publish_event(msg, stamp, received, record.u, outcome, reason)
 
     def _count_record(self, record: ActuationRecord) -> None:
         if record.outcome in (APPLIED, LATE):
@@ -617,7 +752,7 @@ class PlantNode(Node):
         p.x, p.y, p.z = x, y, zz
         record = sim.command
         if record is not None and isinstance(record.tag, tuple):
-            command, received = record.tag
+            command, received, _ = record.tag
             msg.command_sequence = command.sequence
             msg.command_stamp = command.header.stamp
             time_msg(received, msg.command_received)
@@ -691,6 +826,8 @@ class PlantNode(Node):
             self._base_ns = self._stamp()
         previous = self._session
         self._session = new_session()
+        self._fault = None
+        self._watchdog.disarm()
         self._sim.reset(self._z0)
         self._tip = self._dynamics.tip_position(self._z0)
         self._divergence = None
@@ -735,6 +872,9 @@ class PlantNode(Node):
         wall = end - self._wall_start if self._ever_started else 0.0
         z = self._sim.z
         usage = resource.getrusage(resource.RUSAGE_SELF)
+        status = STATUS_NAMES.get(self._status, str(self._status))
+        if self._divergence is not None:
+            status = "diverged"  # braked afterwards (realtime), but the run diverged
         return {
             "node": "plant",
             "cpu_time_s": usage.ru_utime + usage.ru_stime,
@@ -742,7 +882,8 @@ class PlantNode(Node):
                                 if self._ever_started else 0.0),
             "case": self._case.name,
             "timing_mode": self._mode,
-            "status": STATUS_NAMES.get(self._status, str(self._status)),
+            "status": status,
+            "fault": self._fault,
             "started": self._ever_started,
             "finished": self._finished,
             "session": self._session,

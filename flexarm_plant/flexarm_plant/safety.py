@@ -34,7 +34,9 @@ class CommandWatchdog:
 
     def __init__(self, timeout: float):
         self.timeout = self._checked(timeout)
+        self.first_timeout = self.timeout
         self.armed = False
+        self.fed = False
         self.last = 0.0
         self.expiries = 0
 
@@ -45,12 +47,16 @@ class CommandWatchdog:
             raise ValueError(f"watchdog timeout must be positive, got {timeout!r}")
         return timeout
 
-    def arm(self, t: float, timeout: float | None = None) -> None:
-        """Start watching at plant time ``t`` (the first command is due within the timeout),
-        with a new ``timeout`` (s) if given."""
+    def arm(self, t: float, timeout: float | None = None,
+            first_timeout: float | None = None) -> None:
+        """Start watching at plant time ``t``, with a new ``timeout`` (s) if given; the first
+        command is due within ``first_timeout`` (default: the timeout) of ``t``."""
         if timeout is not None:
             self.timeout = self._checked(timeout)
+        self.first_timeout = (self.timeout if first_timeout is None
+                              else max(self.timeout, self._checked(first_timeout)))
         self.armed = True
+        self.fed = False
         self.last = float(t)
 
     def disarm(self) -> None:
@@ -59,6 +65,7 @@ class CommandWatchdog:
     def feed(self, t: float) -> None:
         """A valid command arrived at plant time ``t``."""
         self.last = max(self.last, float(t))
+        self.fed = True
 
     def silence(self, t: float) -> float:
         """Seconds since the last valid command (or the arming) at plant time ``t``."""
@@ -66,7 +73,8 @@ class CommandWatchdog:
 
     def expired(self, t: float) -> bool:
         """True once (then disarmed) when ``t`` is more than the timeout after the last feed."""
-        if self.armed and self.silence(t) > self.timeout:
+        limit = self.timeout if self.fed else self.first_timeout
+        if self.armed and self.silence(t) > limit:
             self.armed = False
             self.expiries += 1
             return True

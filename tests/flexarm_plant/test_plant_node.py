@@ -298,7 +298,7 @@ def test_realtime_grid_actuation_and_parameters(spawn, rclpy_context, tmp_path):
     case, dynamics, _ = _offline()
     slide = case.equilibrium().slide
     child = _start_plant(spawn, tmp_path, timing_mode="realtime", state_rate_hz=1000.0,
-                         actuation_delay=0.005)
+                         actuation_delay=0.005, command_watchdog_timeout=60.0)
     h = Harness(rclpy_context, "realtime")
     try:
         tips, states = h.received["tip"], h.received["state"]
@@ -367,7 +367,7 @@ def test_start_on_request_holds_until_the_start_service(spawn, rclpy_context, tm
     from flexarm_plant.ros_support import STATE_QOS
 
     child = _start_plant(spawn, tmp_path, timing_mode="realtime", start_on_request=True,
-                         min_state_subscribers=2)
+                         min_state_subscribers=2, command_watchdog_timeout=60.0)
     h = Harness(rclpy_context, "realtime", ready=False)  # one plant_state subscriber of 2
     client = h.node.create_client(Trigger, "/plant/start")
 
@@ -456,3 +456,82 @@ def test_lockstep_with_the_controller_equals_the_offline_loop(spawn, rclpy_conte
     assert np.abs(tip - offline.tip[-1]).max() <= 1e-9
     report = _report(child)
     assert report["samples"] == answered and report["dropped_commands"] == 0
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_realtime_watchdog_brakes_faults_and_rearms(spawn, rclpy_context, tmp_path):
+    """The observer stops commanding: FAULT after the watchdog timeout, both joints braked to
+    rest at the bounded deceleration, ~/rearm and a ready observer of the new session resume."""
+    from std_srvs.srv import Trigger
+
+    case, dynamics, _ = _offline()
+    slide = case.equilibrium().slide
+    decel, delay = 20.0, 0.004
+    child = _start_plant(spawn, tmp_path, timing_mode="realtime", state_rate_hz=1000.0,
+                         actuation_delay=delay, brake_deceleration=decel,
+                         joint_acceleration_limit=2.0, command_watchdog_timeout=0.25)
+    h = Harness(rclpy_context, "realtime")
+    rearm = h.node.create_client(Trigger, "/plant/rearm")
+    try:
+        tips, states, events = h.received["tip"], h.received["state"], h.received["actuation"]
+        h.spin_until(lambda: tips, 60.0, child)
+        session = h.session
+        sent, answered = 0, 0
+        while sent < 30:  # command the joints up to speed, one answer per 10 measurements
+            h.spin_until(lambda a=answered: len(tips) > a + 10, 10.0, child)
+            answered = len(tips) - 1
+            u = (1e30, -1e30) if sent == 0 else (1.5, -1.0)
+            h.command(sent, tips[answered], u, dt=DT, slide=slide)
+            sent += 1
+        fault_at = len(states)
+        h.spin_until(lambda: any(s.status == s.STATUS_FAULT for s in states[fault_at:]),
+                     10.0, child)
+        fault = next(s for s in states if s.status == s.STATUS_FAULT)
+        assert fault.reason.startswith("watchdog: no valid command")
+        assert "timeout 0.25 s" in fault.reason
+        assert fault.session == session
+        assert abs(fault.theta_dot) > 0.1  # it was moving when the fault came
+        # braking: every state on the 1 ms grid, the rates fall by at most decel * 1 ms
+        h.spin_until(lambda: abs(states[-1].theta_dot) + abs(states[-1].phi_dot) < 1e-9
+                     and states[-1].status == states[-1].STATUS_FAULT, 20.0, child)
+        braking = [s for s in states if s.status == s.STATUS_FAULT]
+        t = np.array([s.time for s in braking])
+        rates = np.array([(s.theta_dot, s.phi_dot) for s in braking])
+        change = np.abs(np.diff(rates, axis=0)).max(axis=1) / np.maximum(np.diff(t), 1e-12)
+        assert change.max() <= decel * (1 + 1e-6), change.max()
+        assert np.all(np.diff(np.abs(rates[:, 0])) <= 1e-12)  # towards rest, no overshoot
+        count = len(tips)
+        h.executor.spin_until_future_complete(h.never, timeout_sec=0.3)
+        assert len(tips) == count, "measurements while in FAULT"
+        h.command(77, tips[-1], (1.0, 1.0), dt=DT, slide=slide)  # ignored while faulted
+
+        assert rearm.wait_for_service(timeout_sec=10.0)
+        future = rearm.call_async(Trigger.Request())
+        h.executor.spin_until_future_complete(future, timeout_sec=10.0)
+        result = future.result()
+        assert result.success, result.message
+        h.spin_until(lambda: h.session != session and len(tips) > count + 50, 20.0, child)
+        assert tips[count].header.stamp.sec * 10**9 + tips[count].header.stamp.nanosec > \
+            tips[count - 1].header.stamp.sec * 10**9 + tips[count - 1].header.stamp.nanosec
+        resumed = next(s for s in states
+                       if s.session == h.session and s.status == s.STATUS_RUNNING)
+        assert resumed.time > fault.time  # plant time ran on over the fault
+        future = rearm.call_async(Trigger.Request())
+        h.executor.spin_until_future_complete(future, timeout_sec=10.0)
+        assert not future.result().success and "not in FAULT" in future.result().message
+        h.spin_until(lambda: any(e.command_sequence == 77 for e in events), 10.0, child)
+    finally:
+        h.node.destroy_client(rearm)
+        h.close()
+    assert child.stop() == 0, child.output()
+    report = _report(child)
+    assert report["faults"] >= 1 and report["rearms"] == 1
+    assert report["fault"]["reason"].startswith("watchdog")
+    assert report["clamped_commands"] == 1
+    clamped = [e for e in events if e.outcome == e.OUTCOME_CLAMPED]
+    assert len(clamped) == 1 and (clamped[0].theta_acceleration,
+                                  clamped[0].phi_acceleration) == (2.0, -2.0)
+    ignored = next(e for e in events if e.command_sequence == 77)
+    assert ignored.outcome == ignored.OUTCOME_DROPPED
+    assert "FAULT" in child.output()

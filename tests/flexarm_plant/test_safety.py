@@ -41,6 +41,10 @@ def test_watchdog_expires_once_after_the_timeout_without_a_valid_command():
     assert dog.expiries == 1 and not dog.armed
     dog.arm(5.0, timeout=0.5)
     assert dog.timeout == 0.5 and not dog.expired(5.4) and dog.expired(5.6)
+    dog.arm(10.0, timeout=0.05, first_timeout=0.5)  # the first command gets longer
+    assert not dog.expired(10.45)
+    dog.feed(10.45)
+    assert not dog.expired(10.49) and dog.expired(10.51)
     with pytest.raises(ValueError):
         CommandWatchdog(0.0)
 
