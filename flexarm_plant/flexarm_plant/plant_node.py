@@ -531,10 +531,13 @@ class PlantNode(Node):
             if not running:
                 if sim.braking is None:
                     self._diverged()
-                else:  # braked, yet the state went non-finite: nothing more to integrate
+                else:  # braked, yet far out of bounds: nothing more to integrate
                     self._tip = sim.tip_position()
                     self._finished = True
+                    self._reason += f"; integration stopped: {sim.stop_reason}"
                     self._cancel_loop()
+                    self.get_logger().error(f"t = {sim.t:.4f} s: {sim.stop_reason}; "
+                                            f"integration stopped")
                     self._publish_state()
                 return
             active = self._status == PlantState.STATUS_RUNNING

@@ -17,7 +17,8 @@ plant node and the realtime plant node all drive a :class:`PlantSimulator`:
 * :meth:`PlantSimulator.brake` is the safe action: the submitted commands are set aside and
   both joints are brought to rest with a bounded deceleration
   (:func:`~.safety.brake_command`, recomputed every integration step); while braking only a
-  non-finite state stops the integration.
+  non-finite state or a deflection far beyond the divergence bound
+  (:meth:`DivergenceRule.beyond_hard_limit`) stops the integration, at the last state within.
 
 Times: the simulator keeps its plant time both as a float ``t`` (s) and as integer nanoseconds
 ``t_ns``; due instants are ordered on nanoseconds. :meth:`advance` of a span in which no command
@@ -67,6 +68,9 @@ class DivergenceRule:
         Bound (rad) of ``|theta - theta^f|`` and ``|phi - phi^f|``.
     joint_limit : float
         Bound (rad) of ``|theta|`` and ``|phi|``.
+    hard_factor : float
+        A braked arm (after a divergence) is integrated on only while its tip deflection stays
+        below ``hard_factor`` times the divergence bound (:meth:`beyond_hard_limit`).
     """
 
     length: float
@@ -74,12 +78,25 @@ class DivergenceRule:
     deflection_fraction: float = 2.0
     joint_error_limit: float = math.radians(90.0)
     joint_limit: float = math.pi
+    hard_factor: float = 10.0
 
     def __post_init__(self) -> None:
-        for name in ("length", "deflection_fraction", "joint_error_limit", "joint_limit"):
+        for name in ("length", "deflection_fraction", "joint_error_limit", "joint_limit",
+                     "hard_factor"):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
+
+    def beyond_hard_limit(self, z: np.ndarray, n: int) -> str | None:
+        """Why a braked arm's state is not to be integrated on (non-finite, or a tip deflection
+        above ``hard_factor`` x the divergence bound), or None."""
+        if not np.all(np.isfinite(z)):
+            return "non-finite state"
+        bound = self.hard_factor * self.deflection_fraction * self.length
+        deflection = math.hypot(z[3 + n], z[3 + 2 * n])
+        if deflection > bound:
+            return f"tip deflection {deflection:.3g} m above {bound:.3g} m while braking"
+        return None
 
     def reason(self, z: np.ndarray, n: int) -> str | None:
         """Why state ``z`` of an ``n``-element arm counts as diverged, or None."""
@@ -214,6 +231,7 @@ class PlantSimulator:
         self.command: ActuationRecord | None = None
         self.divergence: dict | None = None
         self.stopped = False
+        self.stop_reason = ""
         self.braking: float | None = None
         self._brake_reason = "braking"
         self._queue: list[tuple[int, int, ActuationRecord]] = []
@@ -440,16 +458,21 @@ class PlantSimulator:
 
     def _check(self, z: np.ndarray) -> bool:
         """Take ``z`` as the state unless it diverged (a non-finite one is never taken)."""
-        finite = bool(np.all(np.isfinite(z)))
-        if self.braking is not None:  # the brake holds a diverged arm: only inf/NaN stop it
-            reason = None if finite else "non-finite state"
-        else:
-            reason = self.rule.reason(z, self.n)
-        if finite:
+        if self.braking is not None:  # the brake holds a diverged arm: only far beyond stops it
+            reason = self.rule.beyond_hard_limit(z, self.n)
+            if reason is None:
+                self.z = z
+                return True
+            self.stop_reason = reason
+            self.stopped = True
+            return False
+        reason = self.rule.reason(z, self.n)
+        if np.all(np.isfinite(z)):
             self.z = z
         if reason is None:
             return True
         if self.divergence is None:
             self.divergence = {"time_s": self.t, "reason": reason}
+        self.stop_reason = reason
         self.stopped = True
         return False

@@ -535,3 +535,63 @@ def test_realtime_watchdog_brakes_faults_and_rearms(spawn, rclpy_context, tmp_pa
     ignored = next(e for e in events if e.command_sequence == 77)
     assert ignored.outcome == ignored.OUTCOME_DROPPED
     assert "FAULT" in child.output()
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_realtime_divergence_brakes_and_a_withdrawn_observer_faults(spawn, rclpy_context,
+                                                                     tmp_path):
+    """Absurd commands: the plant reports DIVERGED, then brakes the arm to rest (bounded, finite)
+    instead of integrating on; ~/rearm is refused, ~/reset starts a new session; an observer
+    that withdraws (ready = False) faults the running plant."""
+    from std_srvs.srv import Trigger
+
+    from flexarm_interfaces.srv import Reset
+
+    case, dynamics, _ = _offline()
+    slide = case.equilibrium().slide
+    length = float(case.model().length)
+    child = _start_plant(spawn, tmp_path, timing_mode="realtime", state_rate_hz=1000.0,
+                         actuation_delay=0.0, command_watchdog_timeout=5.0)
+    h = Harness(rclpy_context, "realtime")
+    rearm = h.node.create_client(Trigger, "/plant/rearm")
+    reset = h.node.create_client(Reset, "/plant/reset")
+
+    def call(client, request):
+        future = client.call_async(request)
+        h.executor.spin_until_future_complete(future, timeout_sec=10.0)
+        return future.result()
+
+    try:
+        tips, states = h.received["tip"], h.received["state"]
+        h.spin_until(lambda: tips, 60.0, child)
+        session = h.session
+        h.command(0, tips[-1], (4000.0, -4000.0), slide=slide)
+        h.spin_until(lambda: any(s.status == s.STATUS_DIVERGED for s in states), 20.0, child)
+        h.spin_until(lambda: states[-1].status == states[-1].STATUS_FAULT and (
+            abs(states[-1].theta_dot) + abs(states[-1].phi_dot) < 1e-9
+            or "integration stopped" in states[-1].reason), 30.0, child)
+        diverged = next(s for s in states if s.status == s.STATUS_DIVERGED)
+        faulted = [s for s in states if s.status == s.STATUS_FAULT]
+        assert faulted[0].reason.startswith("diverged: tip deflection")
+        for s in [diverged, *faulted]:  # braked: finite and bounded (10 x the 2 l bound)
+            values = [s.theta, s.phi, s.theta_dot, s.phi_dot, *s.u_y, *s.u_z]
+            assert all(math.isfinite(v) for v in values)
+            assert math.hypot(s.u_y[-1], s.u_z[-1]) <= 20.0 * length
+        refused = call(rearm, Trigger.Request())
+        assert not refused.success and "diverged" in refused.message
+        assert call(reset, Reset.Request()).success
+        h.spin_until(lambda: h.session != session
+                     and states[-1].status == states[-1].STATUS_RUNNING, 20.0, child)
+        h.send_ready(h.session, ready=False)  # the observer withdraws
+        h.spin_until(lambda: states[-1].status == states[-1].STATUS_FAULT, 10.0, child)
+        assert "withdrew" in states[-1].reason
+    finally:
+        h.node.destroy_client(rearm)
+        h.node.destroy_client(reset)
+        h.close()
+    assert child.stop() == 0, child.output()
+    report = _report(child)
+    assert report["faults"] == 2 and report["resets"] == 1
+    assert report["divergence"] is None  # the reset started a clean session
+    assert report["status"] == "fault" and "withdrew" in report["fault"]["reason"]

@@ -137,3 +137,21 @@ def test_a_diverged_arm_is_braked_instead_of_integrated_on():
     assert sim.advance(0.5) and sim.at_rest
     assert sim.divergence["time_s"] == pytest.approx(t)  # the first divergence is kept
     assert np.all(np.isfinite(sim.z))
+
+
+def test_a_braked_arm_far_out_of_bounds_stops_at_its_last_state_within():
+    case, eq, dynamics, z0 = _arm()
+    length = float(case.model().length)
+    # the static sag (about 2 m) is beyond 0.001 l: divergent at once, and beyond 3 x that
+    rule = DivergenceRule(length, deflection_fraction=0.001, hard_factor=3.0)
+    sim = _moving_simulator(divergence=rule)
+    assert sim.diverged
+    z, t = sim.z.copy(), sim.t
+    sim.brake(0.5)
+    assert not sim.advance(GRID)
+    assert "while braking" in sim.stop_reason and sim.stopped
+    assert np.array_equal(sim.z, z) and sim.t == pytest.approx(t + GRID)
+    wide = DivergenceRule(length, deflection_fraction=0.001, hard_factor=1e4)
+    sim = _moving_simulator(divergence=wide)
+    sim.brake(5.0)
+    assert sim.advance(0.3) and sim.at_rest  # within the hard bound: braked to rest
