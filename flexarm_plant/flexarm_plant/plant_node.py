@@ -23,7 +23,8 @@ Start handshake
     counted and reported on ``actuation`` (reason "foreign session").
 Safety (realtime; :mod:`.safety`)
     A command watchdog: no valid command for ``command_watchdog_timeout`` (default: the
-    actuation delay plus 3 sample periods; the first after a start within 0.5 s) -> FAULT:
+    actuation delay plus 3 sample periods of the last command, or of the ready observer
+    before the first; the first after a start within 0.5 s) -> FAULT:
     both joints braked to rest with at most ``brake_deceleration``, an error logged, the
     state published with the reason. It is checked once per wake-up at the previous
     wake-up's instant, up to which the node has read every command that arrived, so a stall
@@ -59,6 +60,7 @@ Divergence
 
 from __future__ import annotations
 
+import functools
 import math
 import resource
 import secrets
@@ -123,6 +125,22 @@ FALLBACK_SAMPLE_PERIOD = 0.01
 FIRST_COMMAND_GRACE = 0.5
 #: Published measurements remembered (sequence -> stamp, plant time) to place commands.
 MEASUREMENT_MEMORY = 4096
+
+
+def _quiet_at_shutdown(callback):
+    """A callback that stays silent when SIGINT/SIGTERM invalidated the context under it
+    (its publishers fail then: part of the shutdown, not an error)."""
+
+    @functools.wraps(callback)  # the signature too: rclpy passes a timer callback what it takes
+    def wrapped(self, *args):
+        try:
+            return callback(self, *args)
+        except BaseException:  # KeyboardInterrupt too: raised after rclpy shut the context
+            if self.context.ok():
+                raise
+            return None
+
+    return wrapped
 
 
 def new_session() -> int:
@@ -295,6 +313,7 @@ class PlantNode(Node):
                     f"{self._config.min_state_subscribers} subscribers")
         return None
 
+    @_quiet_at_shutdown
     def _on_ready(self, msg: ObserverReady) -> None:
         if msg.session != self._session:
             return  # an observer of another (older) session
@@ -328,6 +347,7 @@ class PlantNode(Node):
         response.message = "started"
         return response
 
+    @_quiet_at_shutdown
     def _check_start(self) -> None:
         if self._started or self._status != PlantState.STATUS_WAITING:
             return
@@ -384,6 +404,7 @@ class PlantNode(Node):
         return default_watchdog_timeout(self._config.actuation_delay, period)
 
     # -- commands
+    @_quiet_at_shutdown
     def _on_command(self, msg: JointCommand) -> None:
         received = time.time_ns()
         if msg.session != self._session:
@@ -443,6 +464,7 @@ class PlantNode(Node):
         self._publish_state()
         self._publish_mirrors()
 
+    @_quiet_at_shutdown
     def _check_resend(self) -> None:
         if self._awaiting is None or self._status != PlantState.STATUS_RUNNING:
             return
@@ -481,6 +503,11 @@ class PlantNode(Node):
             self._drop(msg, screened.refused, received)
             return
         self._watchdog.feed(arrival)
+        if self._config.command_watchdog_timeout <= 0.0:  # follows the sample period in force
+            period = msg.sample_period
+            if math.isfinite(period) and period > 0.0:
+                self._watchdog.timeout = default_watchdog_timeout(self._config.actuation_delay,
+                                                                  period)
         sim.submit(screened.u, sample_time, arrival_time=arrival, sequence=msg.sequence,
                    tag=(msg, received, screened.clamped))
         self._publish_records()
@@ -506,6 +533,7 @@ class PlantNode(Node):
                             ActuationEvent.OUTCOME_DROPPED, reason)
 
     # -- realtime stepping
+    @_quiet_at_shutdown
     def _on_step_timer(self) -> None:
         if self._stepper is not None and self._stepper.started and not self._finished:
             self._catch_up(time.time_ns())
@@ -767,6 +795,7 @@ class PlantNode(Node):
         msg.reason = self._reason
         self._state_pub.publish(msg)
 
+    @_quiet_at_shutdown
     def _publish_status(self) -> None:
         """While not running (waiting, holding, diverged): the state at a low rate."""
         if self._status != PlantState.STATUS_RUNNING:

@@ -478,20 +478,24 @@ def test_realtime_watchdog_brakes_faults_and_rearms(spawn, rclpy_context, tmp_pa
         h.spin_until(lambda: tips, 60.0, child)
         session = h.session
         sent, answered = 0, 0
-        while sent < 30:  # command the joints up to speed, one answer per 10 measurements
-            h.spin_until(lambda a=answered: len(tips) > a + 10, 10.0, child)
+
+        def faulted():
+            return any(s.status == s.STATUS_FAULT for s in states)
+
+        # command the joints up to speed (one answer per 10 measurements), then fall silent;
+        # a stall of this process longer than the timeout faults the plant earlier: also fine
+        while sent < 30 and not faulted():
+            h.spin_until(lambda a=answered: len(tips) > a + 10 or faulted(), 10.0, child)
             answered = len(tips) - 1
             u = (1e30, -1e30) if sent == 0 else (1.5, -1.0)
             h.command(sent, tips[answered], u, dt=DT, slide=slide)
             sent += 1
-        fault_at = len(states)
-        h.spin_until(lambda: any(s.status == s.STATUS_FAULT for s in states[fault_at:]),
-                     10.0, child)
+        h.spin_until(faulted, 10.0, child)
         fault = next(s for s in states if s.status == s.STATUS_FAULT)
         assert fault.reason.startswith("watchdog: no valid command")
         assert "timeout 0.25 s" in fault.reason
         assert fault.session == session
-        assert abs(fault.theta_dot) > 0.1  # it was moving when the fault came
+        assert fault.theta_dot > 0.1  # u held >= 1.5 rad/s^2 for >= 0.25 s before the fault
         # braking: every state on the 1 ms grid, the rates fall by at most decel * 1 ms
         h.spin_until(lambda: abs(states[-1].theta_dot) + abs(states[-1].phi_dot) < 1e-9
                      and states[-1].status == states[-1].STATUS_FAULT, 20.0, child)
@@ -517,9 +521,6 @@ def test_realtime_watchdog_brakes_faults_and_rearms(spawn, rclpy_context, tmp_pa
         resumed = next(s for s in states
                        if s.session == h.session and s.status == s.STATUS_RUNNING)
         assert resumed.time > fault.time  # plant time ran on over the fault
-        future = rearm.call_async(Trigger.Request())
-        h.executor.spin_until_future_complete(future, timeout_sec=10.0)
-        assert not future.result().success and "not in FAULT" in future.result().message
         h.spin_until(lambda: any(e.command_sequence == 77 for e in events), 10.0, child)
     finally:
         h.node.destroy_client(rearm)
@@ -583,6 +584,8 @@ def test_realtime_divergence_brakes_and_a_withdrawn_observer_faults(spawn, rclpy
         assert call(reset, Reset.Request()).success
         h.spin_until(lambda: h.session != session
                      and states[-1].status == states[-1].STATUS_RUNNING, 20.0, child)
+        refused = call(rearm, Trigger.Request())
+        assert not refused.success and "not in FAULT" in refused.message
         h.send_ready(h.session, ready=False)  # the observer withdraws
         h.spin_until(lambda: states[-1].status == states[-1].STATUS_FAULT, 10.0, child)
         assert "withdrew" in states[-1].reason
