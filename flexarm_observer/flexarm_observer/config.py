@@ -1,8 +1,11 @@
-"""Controller parameters (SI inside) from the ``observer`` section of a case file.
+"""Controller parameters: one schema (edge units) from which the SI dataclass is made.
 
-The case files (``flexarm_bringup/config/figN.yaml``) give the observer's parameters in the
-paper's units at the edge (degrees for the switch threshold); :func:`controller_parameters_from`
-is the one place that converts them. Pure Python, no ROS.
+The case files (``flexarm_bringup/config/figN.yaml``) and the observer node give the
+observer's parameters in the paper's units at the edge (degrees for the switch threshold).
+:data:`OBSERVER_SCHEMA` describes each once (unit, range, description); the node declares its
+parameters from it (``flexarm_plant.ros_support.declare_schema``), and
+:class:`ControllerParameters` is validated by it, whether built from a mapping
+(:func:`controller_parameters_from`) or directly. Pure Python, no ROS.
 """
 
 from __future__ import annotations
@@ -13,9 +16,11 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Any
 
+from flexarm_plant.schema import ParameterError, ParameterSpec, Schema
+
 
 class LoopVariant(str, Enum):
-    """Structures of the sampled loop (the sampling-rate study, issue 3).
+    """Structures of the sampled loop (the sampling-rate study); see :mod:`~.loops`.
 
     ``STANDARD``
         eqs (84)-(87): at ``t_k`` the controller sees the tip of ``t_k``, sends ``u_k`` for
@@ -56,9 +61,92 @@ class LoopVariant(str, Enum):
     DELAY_COMPENSATED = "delay_compensated"
 
 
+#: Largest accepted sample period (s). Beyond it no paper case is near stable (the slowest
+#: closed-loop poles are ~0.25 1/s, the controlled modes up to 3400 rad/s).
+MAX_SAMPLE_PERIOD = 0.1
+
+
+def _positive(value: float) -> str | None:
+    return None if value > 0 else f"must be positive, got {value!r}"
+
+
+def _two_gains(value: list) -> str | None:
+    if len(value) != 2 or not all(
+        isinstance(g, int | float) and not isinstance(g, bool) and math.isfinite(g) and g > 0
+        for g in value
+    ):
+        return f"must be [c, d], two positive finite numbers, got {value!r}"
+    return None
+
+
+def _gains_si(value: list) -> tuple[float, float]:
+    return (float(value[0]), float(value[1]))
+
+
+#: The observer's parameters as the case files and the node name them (edge units).
+OBSERVER_SCHEMA = Schema([
+    ParameterSpec("observer_elements", 4, "beam elements n-hat of the observer model",
+                  bounds=(1, 64), read_only=True),
+    ParameterSpec("coarse_gains", [40.0, 40.0],
+                  "coarse PD gains [c (1/s^2), d (1/s)], eqs (68)-(69), both channels",
+                  read_only=True, check=_two_gains, to_si=_gains_si),
+    ParameterSpec("control_shift", 25.0, "lambda_0, eq (73)", unit="1/s", bounds=(0.0, 1e4),
+                  read_only=True, check=_positive),
+    ParameterSpec("observer_shift", 26.25, "gamma_0, eq (74)", unit="1/s", bounds=(0.0, 1e4),
+                  read_only=True, check=_positive),
+    ParameterSpec("control_decay", 4.0, "xi, eq (75)", bounds=(0.0, 1e3), read_only=True),
+    ParameterSpec("observer_decay", 4.0, "zeta, eq (76)", bounds=(0.0, 1e3), read_only=True),
+    ParameterSpec("switch_threshold_deg", 5.0,
+                  "theta^e = phi^e: switch to fine control, eq (70)", unit="deg",
+                  bounds=(0.0, 180.0), read_only=True, check=_positive, to_si=math.radians),
+    ParameterSpec("estimator_nonlinear_coarse", True,
+                  "keep N-hat in eq (67) during coarse control (nonlinear n-hat model)",
+                  read_only=True),
+    ParameterSpec("sample_period", 0.001,
+                  "controller sample period dt; changes take effect at the next sample",
+                  unit="s", bounds=(0.0, MAX_SAMPLE_PERIOD), check=_positive),
+    ParameterSpec("unified", False,
+                  "offline only (plant and observer as one continuous system); the node "
+                  "always samples", read_only=True),
+    ParameterSpec("loop_variant", LoopVariant.STANDARD.value,
+                  "structure of the sampled loop (flexarm_observer.loops); "
+                  "'coarse_unheld' is offline only",
+                  choices=tuple(v.value for v in LoopVariant), read_only=True,
+                  to_si=LoopVariant),
+    ParameterSpec("fine_control", True,
+                  "false: coarse control only, never switch to fine control", read_only=True),
+    ParameterSpec("actuation_delay", 0.004,
+                  "delay_compensated: the plant applies a command this long after its "
+                  "measurement; the plant's actuation_delay", unit="s", bounds=(0.0, 1.0),
+                  read_only=True),
+])
+
+#: dataclass field -> (schema name, SI value -> edge value)
+_FIELDS: dict[str, tuple[str, Any]] = {
+    "observer_elements": ("observer_elements", None),
+    "coarse_gains": ("coarse_gains", list),
+    "control_shift": ("control_shift", None),
+    "observer_shift": ("observer_shift", None),
+    "control_decay": ("control_decay", None),
+    "observer_decay": ("observer_decay", None),
+    "switch_threshold": ("switch_threshold_deg", math.degrees),
+    "estimator_nonlinear_coarse": ("estimator_nonlinear_coarse", None),
+    "sample_period": ("sample_period", None),
+    "unified": ("unified", None),
+    "variant": ("loop_variant", lambda v: v.value if isinstance(v, LoopVariant) else v),
+    "fine_control": ("fine_control", None),
+    "actuation_delay": ("actuation_delay", None),
+}
+
+
+def sample_period_spec() -> ParameterSpec:
+    """The one description (and check) of the sample period (s)."""
+    return OBSERVER_SCHEMA["sample_period"]
+
+
 @dataclass(frozen=True)
 class ControllerParameters:
-    """Observer/controller parameters, SI units.
+    """Observer/controller parameters, SI units, validated by :data:`OBSERVER_SCHEMA`.
 
     Attributes
     ----------
@@ -80,12 +168,11 @@ class ControllerParameters:
         Plant and observer as one continuous system (``dt -> 0``), offline only.
     variant : LoopVariant
         Structure of the sampled loop; :attr:`LoopVariant.STANDARD` is the paper's.
-    actuation_delay : float
-        ``DELAY_COMPENSATED``: how long after its measurement the plant applies a command (s).
-        Optional key ``actuation_delay``.
     fine_control : bool
         ``False``: coarse control only, never switch (the paper's remark that coarse control
-        with damping converges, slowly). Optional key ``fine_control``.
+        with damping converges, slowly).
+    actuation_delay : float
+        ``DELAY_COMPENSATED``: how long after its measurement the plant applies a command (s).
     """
 
     observer_elements: int = 4
@@ -103,123 +190,30 @@ class ControllerParameters:
     actuation_delay: float = 0.004
 
     def __post_init__(self) -> None:
-        n = self.observer_elements
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(f"observer_elements must be a positive integer, got {n!r}")
-        gains = tuple(self.coarse_gains)
-        if len(gains) != 2 or not all(_is_number(g) and g > 0 and math.isfinite(g) for g in gains):
-            raise ValueError(
-                f"coarse_gains must be two positive finite numbers, got {self.coarse_gains!r}"
-            )
-        object.__setattr__(self, "coarse_gains", (float(gains[0]), float(gains[1])))
-        for name in ("control_shift", "observer_shift", "switch_threshold", "sample_period"):
+        for name, (key, to_edge) in _FIELDS.items():
             value = getattr(self, name)
-            if not (_is_number(value) and value > 0 and math.isfinite(value)):
-                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-            object.__setattr__(self, name, float(value))
-        for name in ("control_decay", "observer_decay", "actuation_delay"):
-            value = getattr(self, name)
-            if not (_is_number(value) and value >= 0 and math.isfinite(value)):
-                raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
-            object.__setattr__(self, name, float(value))
-        for name in ("estimator_nonlinear_coarse", "unified", "fine_control"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be a boolean, got {getattr(self, name)!r}")
-        try:
-            object.__setattr__(self, "variant", LoopVariant(self.variant))
-        except ValueError:
-            known = ", ".join(v.value for v in LoopVariant)
-            raise ValueError(f"variant must be one of {known}, got {self.variant!r}") from None
-
-
-def _is_number(value: Any) -> bool:
-    return not isinstance(value, bool) and isinstance(value, int | float)
-
-
-#: Keys read from the observer section (paper units at the edge), in the case files' order.
-OBSERVER_KEYS = (
-    "observer_elements",
-    "coarse_gains",
-    "control_shift",
-    "observer_shift",
-    "control_decay",
-    "observer_decay",
-    "switch_threshold_deg",
-    "estimator_nonlinear_coarse",
-    "sample_period",
-    "unified",
-)
+            if name == "coarse_gains" and not isinstance(value, list | tuple):
+                raise ParameterError(f"{key}: must be [c, d], two positive finite numbers, "
+                                     f"got {value!r}")
+            spec = OBSERVER_SCHEMA[key]
+            edge = value if to_edge is None else to_edge(value)
+            spec.validate(edge)
+            if name == "switch_threshold":
+                value = float(value)  # SI already: no round trip through degrees
+            elif name == "variant":
+                value = LoopVariant(value)
+            else:
+                value = spec.si(edge)
+            object.__setattr__(self, name, value)
 
 
 def controller_parameters_from(params: Mapping[str, Any]) -> ControllerParameters:
-    """:class:`ControllerParameters` from an observer section.
+    """:class:`ControllerParameters` from an observer section (edge units).
 
-    E.g. ``controller_parameters_from(node_parameters(case, "observer"))``.
-
-    Keys as in the case files (:data:`OBSERVER_KEYS`, plus the optional ``loop_variant``,
-    ``fine_control`` and ``actuation_delay``); a
-    missing key takes the :class:`ControllerParameters` default, keys of other sections (the
-    arm's) are ignored. Raises ``ValueError`` naming the offending key.
+    E.g. ``controller_parameters_from(node_parameters(case, "observer"))``. Keys are the names
+    of :data:`OBSERVER_SCHEMA`; a missing key takes its default, keys of other sections (the
+    arm's, the node's) are ignored. Raises :class:`~flexarm_plant.schema.ParameterError` (a
+    ``ValueError``) naming the offending key.
     """
-    defaults = ControllerParameters()
-    values: dict[str, Any] = {}
-
-    def get(key: str, default: Any) -> Any:
-        return params[key] if key in params else default
-
-    def number(key: str, default: float, positive: bool = True) -> float:
-        value = get(key, default)
-        if not _is_number(value) or not math.isfinite(float(value)):
-            raise ValueError(f"observer parameter {key!r} must be a finite number, got {value!r}")
-        value = float(value)
-        if (positive and value <= 0) or value < 0:
-            raise ValueError(f"observer parameter {key!r} must be positive, got {value!r}")
-        return value
-
-    def flag(key: str, default: bool) -> bool:
-        value = get(key, default)
-        if not isinstance(value, bool):
-            raise ValueError(f"observer parameter {key!r} must be true or false, got {value!r}")
-        return value
-
-    elements = get("observer_elements", defaults.observer_elements)
-    if isinstance(elements, bool) or not isinstance(elements, int) or elements < 1:
-        raise ValueError(
-            f"observer parameter 'observer_elements' must be a positive integer, got {elements!r}"
-        )
-    values["observer_elements"] = elements
-    gains = get("coarse_gains", defaults.coarse_gains)
-    try:
-        gains = tuple(gains)
-    except TypeError:
-        gains = (gains,)
-    if len(gains) != 2 or not all(_is_number(g) and math.isfinite(g) and g > 0 for g in gains):
-        raise ValueError(
-            "observer parameter 'coarse_gains' must be [c, d], two positive numbers, "
-            f"got {params.get('coarse_gains')!r}"
-        )
-    values["coarse_gains"] = (float(gains[0]), float(gains[1]))
-    values["control_shift"] = number("control_shift", defaults.control_shift)
-    values["observer_shift"] = number("observer_shift", defaults.observer_shift)
-    values["control_decay"] = number("control_decay", defaults.control_decay, positive=False)
-    values["observer_decay"] = number("observer_decay", defaults.observer_decay, positive=False)
-    values["switch_threshold"] = math.radians(
-        number("switch_threshold_deg", math.degrees(defaults.switch_threshold))
-    )
-    values["estimator_nonlinear_coarse"] = flag(
-        "estimator_nonlinear_coarse", defaults.estimator_nonlinear_coarse
-    )
-    values["sample_period"] = number("sample_period", defaults.sample_period)
-    values["unified"] = flag("unified", defaults.unified)
-    values["fine_control"] = flag("fine_control", defaults.fine_control)
-    values["actuation_delay"] = number("actuation_delay", defaults.actuation_delay,
-                                       positive=False)
-    variant = get("loop_variant", defaults.variant.value)
-    try:
-        values["variant"] = LoopVariant(variant)
-    except ValueError:
-        known = ", ".join(v.value for v in LoopVariant)
-        raise ValueError(
-            f"observer parameter 'loop_variant' must be one of {known}, got {variant!r}"
-        ) from None
-    return ControllerParameters(**values)
+    values = OBSERVER_SCHEMA.parse({k: v for k, v in params.items() if k in OBSERVER_SCHEMA})
+    return ControllerParameters(**{name: values[key] for name, (key, _) in _FIELDS.items()})

@@ -2,10 +2,12 @@
 
 :class:`ControllerDesign` holds everything that depends on the arm, the target and the
 parameters but not on the sample period: the plant's final state, the ``n-hat``-element
-observer model (undamped, ``equations.md`` §12) and its linear model, and the verified gains.
+observer model (undamped, ``docs/physics.md``) and its linear model, and the verified gains.
 
-:class:`Controller` is the sampled controller, the object the ROS observer node wraps. One
-:meth:`Controller.update` is one sample at ``t_k``:
+:class:`Controller` is the sampled controller, the object the ROS observer node wraps. It is an
+estimator (:mod:`~.estimator`: the nonlinear or linear coarse stage, the linear fine stage) run
+by the loop strategy of its variant (:mod:`~.loops`). One :meth:`Controller.update` is one
+sample at ``t_k``:
 
 1. ``delta_k`` from the measured tip position, exactly (eq 58);
 2. the switch check (eq 70) on the estimator's joint angles at ``t_k``: both within the
@@ -20,15 +22,10 @@ observer model (undamped, ``equations.md`` §12) and its linear model, and the v
    integrated with :class:`flexarm_plant.integrator.PlantIntegrator` (``u`` held), or the
    linear model (exact step) when ``estimator_nonlinear_coarse`` is false.
 
-``delay_compensated`` (a plant that applies each command ``actuation_delay`` = ``D`` after its
-measurement, as the realtime graph does): the estimator is driven by the commands as the plant
-applies them, each from its own instant (piecewise exact steps), and ``u_k`` comes from the
-estimate predicted to ``t_k + D`` with the commands already sent, ``delta_k`` held.
-
 Missed samples (``update(tip, periods=k)``, ``k > 1``: the previous sample was ``k dt`` ago):
 the plant held the last command all that time, so before step 1 the estimator runs on over the
 ``(k - 1) dt`` it missed with the input and ``delta`` of its last step held, and the sample then
-proceeds as above from ``t_k``.
+proceeds as above from ``t_k``. (``delay_compensated``: :class:`~.loops.PredictiveLoop`.)
 
 :class:`UnifiedLoop` is the continuous (``dt -> 0``) closed loop, offline only: plant and
 estimator integrated together as ``w' = L w + g(w)`` with ETDRK4
@@ -40,28 +37,40 @@ Pure Python, no ROS.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+import time
+from dataclasses import replace
 
 import numpy as np
-from scipy.linalg import expm
 from scipy.optimize import brentq
 
 from flexarm_plant.case import ArmCase
 from flexarm_plant.dynamics import ArmDynamics, rotation
 from flexarm_plant.equilibrium import Equilibrium
-from flexarm_plant.integrator import ExponentialRK4, PlantIntegrator, accuracy_step
+from flexarm_plant.integrator import ExponentialRK4, accuracy_step
 from flexarm_plant.model import ArmModel
 
-from .config import ControllerParameters, LoopVariant
-from .linear_model import LinearModel, linear_model, measurement_delta
+from .config import MAX_SAMPLE_PERIOD, ControllerParameters, LoopVariant, sample_period_spec
+from .discretise import FineStep, exact_step, repeat_step, rk4_classic, rk4_step
+from .linear_model import LinearModel, linear_model
+from .loops import COARSE, FINE, ControlOutput, LoopSpec, loop_for
 from .poles import Gains, design_gains
 
-#: Largest accepted sample period (s). Beyond it no paper case is near stable (the slowest
-#: closed-loop poles are ~0.25 1/s, the controlled modes up to 3400 rad/s).
-MAX_SAMPLE_PERIOD = 0.1
-
-COARSE = "coarse"
-FINE = "fine"
+__all__ = [
+    "COARSE",
+    "FINE",
+    "MAX_SAMPLE_PERIOD",
+    "ControlOutput",
+    "Controller",
+    "ControllerDesign",
+    "FineStep",
+    "UnifiedLoop",
+    "accuracy_step",
+    "exact_step",
+    "measure_update_cost",
+    "rk4_classic",
+    "rk4_step",
+    "unified_step",
+]
 
 
 def unified_step(model: ArmModel) -> float:
@@ -76,68 +85,6 @@ def unified_step(model: ArmModel) -> float:
     """
     return 0.5 * accuracy_step(model)
 
-
-@dataclass(frozen=True)
-class ControlOutput:
-    """One sample's output.
-
-    ``theta_acceleration``, ``phi_acceleration``: ``u = (theta_ddot, phi_ddot)`` (rad/s^2) to hold
-    over the interval; ``mode``: the law that produced it (``'coarse'`` or ``'fine'``);
-    ``delta``: the exact measurement (58) of this sample (m, (3,)); ``switched``: this sample
-    is the switch to fine control.
-    """
-
-    theta_acceleration: float
-    phi_acceleration: float
-    mode: str
-    delta: np.ndarray
-    switched: bool
-
-
-@dataclass(frozen=True)
-class FineStep:
-    """Discretised fine-stage estimator for one interval ``h``, per channel ``k = 0, 1``.
-
-    ``alpha_k <- phi[k] @ alpha_k + gamma_u[k] * u_k + gamma_delta[k] * delta_k``.
-    """
-
-    h: float
-    phi: tuple[np.ndarray, np.ndarray]
-    gamma_u: tuple[np.ndarray, np.ndarray]
-    gamma_delta: tuple[np.ndarray, np.ndarray]
-
-
-def exact_step(matrix: np.ndarray, inputs: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(Phi, Gamma)`` of ``x' = M x + G w`` with ``w`` held over ``h``.
-
-    The top block row of ``expm([[M, G], [0, 0]] h)``.
-    """
-    size = matrix.shape[0]
-    width = inputs.shape[1]
-    aug = np.zeros((size + width, size + width))
-    aug[:size, :size] = matrix
-    aug[:size, size:] = inputs
-    e = expm(aug * h)
-    return e[:size, :size], e[:size, size:]
-
-
-def rk4_step(matrix: np.ndarray, inputs: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(Phi, Gamma)`` of one classical RK4 step ``h`` of ``x' = M x + G w`` (``w`` held)."""
-    x = matrix * h
-    ident = np.eye(matrix.shape[0])
-    x2 = x @ x
-    x3 = x2 @ x
-    phi = ident + x + x2 / 2 + x3 / 6 + x3 @ x / 24
-    series = ident + x / 2 + x2 / 6 + x3 / 24
-    return phi, h * series @ inputs
-
-
-def _repeat(phi: np.ndarray, gamma: np.ndarray, times: int) -> tuple[np.ndarray, np.ndarray]:
-    """``times`` consecutive steps of ``x <- phi x + gamma w`` with ``w`` held."""
-    out_phi, out_gamma = phi.copy(), gamma.copy()
-    for _ in range(times - 1):
-        out_phi, out_gamma = phi @ out_phi, phi @ out_gamma + gamma
-    return out_phi, out_gamma
 
 
 class ControllerDesign:
@@ -154,7 +101,7 @@ class ControllerDesign:
     observer_dynamics : ArmDynamics
         Its nonlinear dynamics at the plant's slide ``d`` (the coarse estimator, eq 67).
     linear : LinearModel
-        ``A-hat_k, B-hat_k, H-hat_k`` (also as :attr:`A1`, :attr:`A2`, :attr:`B1`, ...).
+        ``A-hat_k, B-hat_k, H-hat_k``.
     gains : Gains
         ``C_k``, ``L_k`` and their pole verification.
     estimator_max_step : float
@@ -204,31 +151,6 @@ class ControllerDesign:
         step = accuracy_step(arm_case.model())
         return cls(arm_case, params, equilibrium, observer_model, linear, gains, step)
 
-    # convenience views of the linear model
-    @property
-    def A1(self) -> np.ndarray:
-        return self.linear.A1
-
-    @property
-    def A2(self) -> np.ndarray:
-        return self.linear.A2
-
-    @property
-    def B1(self) -> np.ndarray:
-        return self.linear.B1
-
-    @property
-    def B2(self) -> np.ndarray:
-        return self.linear.B2
-
-    @property
-    def H1(self) -> np.ndarray:
-        return self.linear.H1
-
-    @property
-    def H2(self) -> np.ndarray:
-        return self.linear.H2
-
     # -- laws ---------------------------------------------------------------------------------
     def coarse_law(
         self, theta_hat: float, phi_hat: float, theta_dot_hat: float, phi_dot_hat: float
@@ -270,7 +192,7 @@ class ControllerDesign:
             if method == "exact":
                 phi, gamma = exact_step(self.fine_matrix[k], self.fine_inputs[k], h * repeats)
             elif method == "rk4":
-                phi, gamma = _repeat(
+                phi, gamma = repeat_step(
                     *rk4_step(self.fine_matrix[k], self.fine_inputs[k], h), repeats
                 )
             elif method == "closed":  # eq (83) inside the interval, only delta held
@@ -286,6 +208,7 @@ class ControllerDesign:
         return FineStep(h * repeats, tuple(phis), tuple(gus), tuple(gds))
 
 
+
 class Controller:
     """The sampled observer/controller (eqs 63-70, 84-87); see the module docstring.
 
@@ -295,20 +218,17 @@ class Controller:
     sample_period : float
         ``dt`` (s), ``0 < dt <=`` :data:`MAX_SAMPLE_PERIOD`.
 
-    The loop structure is ``design.params.variant`` (:class:`~.config.LoopVariant`); the
-    default is the paper's. After construction the estimator is :meth:`reset` to the case's
-    initial state.
+    The loop structure is ``design.params.variant`` (:class:`~.config.LoopVariant`, run as its
+    :class:`~.loops.LoopSpec`); the default is the paper's. After construction the estimator
+    is :meth:`reset` to the case's initial state.
     """
 
     def __init__(self, design: ControllerDesign, sample_period: float):
         self._design = design
         self.variant = LoopVariant(design.params.variant)
-        self._integrator = PlantIntegrator(design.observer_dynamics, design.estimator_max_step)
-        lin = design.linear
-        self._coarse_inputs = tuple(b.reshape(-1, 1) for b in (lin.B1, lin.B2))
+        self.spec: LoopSpec = loop_for(self.variant)
+        self._loop = self.spec.make_loop(design)
         self._dt = float("nan")
-        self._steps: dict[int, object] = {}
-        self._fine_steps: dict[int, FineStep] = {}  # delay_compensated: per step length (ns)
         self.set_sample_period(sample_period)
         case = design.arm_case
         self.reset(case.initial_theta, case.initial_phi, case.initial_deflection)
@@ -320,7 +240,7 @@ class Controller:
 
     @property
     def mode(self) -> str:
-        return self._mode
+        return self._loop.mode
 
     @property
     def sample_period(self) -> float:
@@ -329,110 +249,58 @@ class Controller:
     @property
     def time(self) -> float:
         """Estimator time (s) since :meth:`reset`."""
-        return self._time
+        return self._loop.time
 
     @property
     def samples(self) -> int:
-        return self._samples
+        return self._loop.samples
 
     @property
     def switch_time(self) -> float | None:
-        """Estimator time of the switch to fine control, or ``None``."""
-        return self._switch_time
+        """Estimator time (s) of the switch to fine control, or ``None``."""
+        return self._loop.switch_time
 
     @property
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
         """``(alpha-hat_1, alpha-hat_2)`` in the observer's linear coordinates."""
-        if self._zhat is not None:
-            return self._design.linear.state_to_alpha(self._zhat)
-        return self._alpha[0].copy(), self._alpha[1].copy()
+        return self._loop.estimate()
 
     @property
     def estimated_angles(self) -> tuple[float, float, float, float]:
-        """``(theta-hat, phi-hat, theta-hat-dot, phi-hat-dot)``."""
-        return self._angles_of(self._get_estimate())
-
-    def _angles_of(self, state) -> tuple[float, float, float, float]:
-        """The joint angles and rates of an estimator state (n-hat state or ``alpha`` pair)."""
-        if self._zhat is not None:
-            z = state
-            return float(z[0]), float(z[1]), float(z[2]), float(z[3])
-        lin = self._design.linear
-        a1, a2 = state
-        return (
-            lin.theta_f + float(a1[lin.angle_index]),
-            lin.phi_f + float(a2[lin.angle_index]),
-            float(a1[lin.rate_index]),
-            float(a2[lin.rate_index]),
-        )
+        """``(theta-hat, phi-hat, theta-hat-dot, phi-hat-dot)`` (rad, rad/s)."""
+        return self._loop.angles_of(self._loop.state)
 
     # -- configuration ------------------------------------------------------------------------
     def set_sample_period(self, dt: float) -> None:
-        """Set ``dt`` and re-discretise; ``ValueError`` with the reason if it is not usable."""
-        if isinstance(dt, bool) or not isinstance(dt, int | float | np.floating | np.integer):
-            raise ValueError(f"sample period must be a number, got {dt!r}")
-        dt = float(dt)
-        if math.isnan(dt) or math.isinf(dt):
-            raise ValueError(f"sample period must be finite, got {dt}")
-        if dt <= 0:
-            raise ValueError(f"sample period must be positive, got {dt}")
-        if dt > MAX_SAMPLE_PERIOD:
-            raise ValueError(f"sample period {dt} s exceeds the maximum {MAX_SAMPLE_PERIOD} s")
+        """Set ``dt`` (s) and re-discretise; ``ValueError`` with the reason if it is not usable.
+
+        The bounds are those of the ``sample_period`` parameter
+        (:func:`~.config.sample_period_spec`); the estimator must also discretise it.
+        """
+        if isinstance(dt, np.floating | np.integer) and not isinstance(dt, bool):
+            dt = float(dt)
+        dt = sample_period_spec().validate(dt)
+        loop = self._loop
         try:
-            steps = {1: self._discretise(dt, 1)}
+            fine = loop.fine.discretise(dt)
+            coarse = loop.coarse.discretise(dt)
+            if not fine.finite():
+                raise ValueError("non-finite fine discretisation")
+            if coarse is not None and not all(np.all(np.isfinite(x)) for pair in coarse
+                                              for x in pair):
+                raise ValueError("non-finite coarse discretisation")
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
             raise ValueError(f"cannot discretise the estimator at dt = {dt} s: {exc}") from exc
         self._dt = dt
-        self._steps = steps
-        # warm the coarse integrator's scheme for this interval
-        count, h = self._integrator.steps_for(dt)
-        self._integrator.scheme(h)
-
-    def _discretise(self, dt: float, periods: int) -> dict:
-        d = self._design
-        rk4_fine = self.variant in (LoopVariant.RK4_FINE, LoopVariant.RK4_ALL)
-        method = "rk4" if rk4_fine else "exact"
-        if self.variant == LoopVariant.ESTIMATOR_CLOSED:
-            method = "closed"
-        out = {"fine": d.fine_step(dt, method, periods)}
-        if not d.params.estimator_nonlinear_coarse:
-            lin = d.linear
-            a = (lin.A1, lin.A2)
-            coarse = []
-            for k in (0, 1):
-                if self.variant == LoopVariant.COARSE_UNHELD:
-                    m = a[k] - np.outer(self._coarse_inputs[k][:, 0], d.coarse_pd_matrix())
-                    phi, _ = exact_step(m, self._coarse_inputs[k], dt * periods)
-                    gamma = np.zeros_like(self._coarse_inputs[k])
-                elif self.variant == LoopVariant.RK4_ALL:
-                    phi, gamma = _repeat(*rk4_step(a[k], self._coarse_inputs[k], dt), periods)
-                else:
-                    phi, gamma = exact_step(a[k], self._coarse_inputs[k], dt * periods)
-                coarse.append((phi, gamma[:, 0].copy()))
-            out["coarse"] = coarse
-        for key, value in out.items():
-            arrays = (
-                [*value.phi, *value.gamma_u, *value.gamma_delta]
-                if key == "fine"
-                else [x for pair in value for x in pair]
-            )
-            if not all(np.all(np.isfinite(x)) for x in arrays):
-                raise ValueError(f"non-finite {key} discretisation")
-        return out
-
-    def _step_for(self, periods: int) -> dict:
-        step = self._steps.get(periods)
-        if step is None:
-            if len(self._steps) > 16:
-                self._steps = {1: self._steps[1]}
-            step = self._discretise(self._dt, periods)
-            self._steps[periods] = step
-        return step
+        loop.dt = dt
+        loop.fine.set_sample_period(dt, fine)
+        loop.coarse.set_sample_period(dt, coarse)
 
     def reset(
         self, initial_theta: float, initial_phi: float, deflection: str = "deflected"
     ) -> None:
-        """Restart: coarse mode, time 0, the estimator at rest at ``(initial_theta, initial_phi)``.
+        """Restart: coarse mode, time 0, the estimator at rest at ``(initial_theta, initial_phi)``
+        (rad).
 
         ``deflection``: ``'deflected'`` (the n-hat model's static sag at ``initial_phi``) or
         ``'undeformed'``.
@@ -448,25 +316,7 @@ class Controller:
             zhat = dyn.layout.pack(float(initial_theta), float(initial_phi), zero, zero)
         else:
             raise ValueError(f"deflection must be 'deflected' or 'undeformed', got {deflection!r}")
-        self._mode = COARSE
-        self._time = 0.0
-        self._samples = 0
-        self._switch_time: float | None = None
-        self._u_previous = (0.0, 0.0)
-        self._delta_previous: np.ndarray | None = None
-        self._u_last = (0.0, 0.0)  # the input and delta of the last estimator step
-        self._delta_last: np.ndarray | None = None
-        # delay_compensated: the plant's command in force and those still to come (ns, u)
-        self._u_active = (0.0, 0.0)
-        self._in_flight: list[tuple[int, tuple[float, float]]] = []
-        self._prediction: tuple[int, object] | None = None  # coarse: (instant, predicted state)
-        self._estimate_ns = 0  # the instant the estimate is for
-        if self._design.params.estimator_nonlinear_coarse:
-            self._zhat: np.ndarray | None = zhat
-            self._alpha: tuple[np.ndarray, np.ndarray] | None = None
-        else:
-            self._zhat = None
-            self._alpha = self._design.linear.state_to_alpha(zhat)
+        self._loop.reset(zhat)
 
     # -- the sample ---------------------------------------------------------------------------
     def update(self, tip_position, periods: int = 1) -> ControlOutput:
@@ -481,195 +331,31 @@ class Controller:
             raise ValueError(f"tip position must be 3 finite numbers, got {tip_position!r}")
         if isinstance(periods, bool) or int(periods) != periods or periods < 1:
             raise ValueError(f"periods must be a positive integer, got {periods!r}")
-        periods = int(periods) if self._samples else 1  # nothing to hold before the first
-        d = self._design
-        if self.variant == LoopVariant.DELAY_COMPENSATED:
-            return self._update_compensated(tip, periods)
-        if periods > 1:
-            self._hold(periods - 1)
-        delta = measurement_delta(tip, d.equilibrium, d.length)
-        delta_used = delta
-        if self.variant == LoopVariant.DELAY_U_DELTA and self._delta_previous is not None:
-            delta_used = self._delta_previous
-        switched = self._check_switch()
-        if self._mode == COARSE:
-            u = d.coarse_law(*self.estimated_angles)
-            self._advance_coarse(u, 1)
-        else:
-            u = d.fine_law(*self._alpha)
-            self._advance_fine(u, delta_used, 1)
-        self._u_last, self._delta_last = u, delta_used
-        self._time += periods * self._dt
-        self._samples += 1
-        sent = u
-        if self.variant in (LoopVariant.DELAY_U, LoopVariant.DELAY_U_DELTA):
-            sent, self._u_previous = self._u_previous, u
-        self._delta_previous = delta
-        mode = FINE if (self._mode == FINE) else COARSE
-        return ControlOutput(float(sent[0]), float(sent[1]), mode, delta, switched)
-
-    # -- delay_compensated ----------------------------------------------------------------------
-    def _update_compensated(self, tip: np.ndarray, periods: int) -> ControlOutput:
-        d = self._design
-        dt_ns = int(round(self._dt * 1e9))
-        delay_ns = int(round(d.params.actuation_delay * 1e9))
-        # the last step ended where the estimate is (a new dt counts from this sample on)
-        t_ns = self._estimate_ns + (periods - 1) * dt_ns if self._samples else 0
-        if self._estimate_ns < t_ns:  # missed samples: on to t_k with the plant's commands
-            self._set_estimate(self._propagate(self._get_estimate(), self._estimate_ns, t_ns,
-                                               self._delta_last, commit=True))
-        delta = measurement_delta(tip, d.equilibrium, d.length)
-        switched = self._check_switch()
-        state = self._get_estimate()
-        step_end, horizon = t_ns + dt_ns, t_ns + delay_ns
-        start = t_ns
-        if delay_ns >= dt_ns:  # this sample's step is the start of the prediction: take it once
-            state = self._propagate(state, t_ns, step_end, delta, commit=True)
-            self._set_estimate(state)
-            start = step_end
-        cached = self._prediction
-        if self._mode == COARSE and cached is not None and start <= cached[0] <= horizon:
-            # open loop (no delta): the last prediction is exact, so go on from it (one step
-            # instead of the whole horizon)
-            start, state = cached
-        predicted = self._propagate(state, start, horizon, delta, commit=False)
-        self._prediction = (horizon, predicted) if self._mode == COARSE else None
-        if self._mode == COARSE:
-            u = d.coarse_law(*self._angles_of(predicted))
-        else:
-            u = d.fine_law(*predicted)
-        u = (float(u[0]), float(u[1]))
-        if delay_ns > 0:
-            self._in_flight.append((horizon, u))
-        else:
-            self._u_active = u
-        if delay_ns < dt_ns:  # on from the prediction: u_k acts from t_k + delay
-            self._set_estimate(self._propagate(predicted, horizon, step_end, delta, commit=True))
-        self._estimate_ns = step_end
-        self._delta_last = delta
-        self._time = self._estimate_ns * 1e-9
-        self._samples += 1
-        mode = FINE if self._mode == FINE else COARSE
-        return ControlOutput(u[0], u[1], mode, delta, switched)
-
-    def _get_estimate(self):
-        return self._zhat if self._zhat is not None else self._alpha
-
-    def _set_estimate(self, state) -> None:
-        if self._zhat is not None:
-            self._zhat = state
-        else:
-            self._alpha = state
-
-    def _propagate(self, state, t0_ns: int, t1_ns: int, delta, commit: bool):
-        """``state`` from ``t0`` to ``t1`` with each command from the instant the plant applies
-        it (``delta`` held); ``commit``: those commands are now in force (the plant's view)."""
-        active = self._u_active
-        flight = self._in_flight
-        i, t = 0, t0_ns
-        while t < t1_ns:
-            if i < len(flight) and flight[i][0] <= t:
-                active = flight[i][1]
-                i += 1
-                continue
-            end = min(t1_ns, flight[i][0]) if i < len(flight) else t1_ns
-            state = self._step_state(state, active, delta, end - t)
-            t = end
-        if commit:  # a command due exactly at t1 stays in flight: it acts from t1 on
-            self._u_active = active
-            del flight[:i]
-        return state
-
-    def _step_state(self, state, u, delta, h_ns: int):
-        """One exact step of ``h_ns`` with ``u`` (and, fine, ``delta``) held."""
-        h = h_ns * 1e-9
-        if self._mode == FINE:
-            step = self._fine_steps.get(h_ns)
-            if step is None:
-                if len(self._fine_steps) > 64:
-                    self._fine_steps.clear()
-                step = self._design.fine_step(h)
-                self._fine_steps[h_ns] = step
-            a1, a2 = state
-            return (step.phi[0] @ a1 + step.gamma_u[0] * u[0] + step.gamma_delta[0] * delta[1],
-                    step.phi[1] @ a2 + step.gamma_u[1] * u[1] + step.gamma_delta[1] * delta[2])
-        if self._zhat is not None:
-            return self._integrator.advance(state, u, h)
-        lin = self._design.linear
-        out = []
-        for k, a in enumerate((lin.A1, lin.A2)):
-            phi, gamma = exact_step(a, self._coarse_inputs[k], h)
-            out.append(phi @ state[k] + gamma[:, 0] * u[k])
-        return tuple(out)
-
-    def _check_switch(self) -> bool:
-        """Eq (70) on the estimate at ``t_k``: enter fine control (once); True if it did now."""
-        if self._mode != COARSE:
-            return False
-        theta, phi, _, _ = self.estimated_angles
-        if not self._design.within_switch_threshold(theta, phi):
-            return False
-        self._enter_fine()
-        return True
-
-    def _hold(self, missed: int) -> None:
-        """The missed samples: ``missed * dt`` more of the last step's input and ``delta``."""
-        if self._mode == COARSE:
-            self._advance_coarse(self._u_last, missed)
-        else:
-            self._advance_fine(self._u_last, self._delta_last, missed)
-
-    def _enter_fine(self) -> None:
-        if self._zhat is not None:
-            self._alpha = self._design.linear.state_to_alpha(self._zhat)
-            self._zhat = None
-        self._mode = FINE
-        self._switch_time = self._time
-
-    def _advance_fine(self, u, delta, periods: int) -> None:
-        step: FineStep = self._step_for(periods)["fine"]
-        a1, a2 = self._alpha
-        self._alpha = (
-            step.phi[0] @ a1 + step.gamma_u[0] * u[0] + step.gamma_delta[0] * delta[1],
-            step.phi[1] @ a2 + step.gamma_u[1] * u[1] + step.gamma_delta[1] * delta[2],
-        )
-
-    def _advance_coarse(self, u, periods: int) -> None:
-        h = periods * self._dt
-        if self._zhat is None:  # linear coarse estimator (N-hat omitted)
-            step = self._step_for(periods)["coarse"]
-            a1, a2 = self._alpha
-            self._alpha = (step[0][0] @ a1 + step[0][1] * u[0], step[1][0] @ a2 + step[1][1] * u[1])
-            return
-        dyn = self._design.observer_dynamics
-        if self.variant == LoopVariant.COARSE_UNHELD:
-            law = self._design.coarse_law
-            count, sub = self._integrator.steps_for(h)
-            scheme = self._integrator.scheme(sub)
-
-            def forcing(s: np.ndarray) -> np.ndarray:
-                return dyn.forcing(s, law(s[0], s[1], s[2], s[3]))
-
-            z = self._zhat
-            for _ in range(count):
-                z = scheme.step(z, forcing)
-            self._zhat = z
-        elif self.variant == LoopVariant.RK4_ALL:
-            z = self._zhat
-            for _ in range(periods):
-                z = rk4_classic(dyn.derivative, z, u, self._dt)
-            self._zhat = z
-        else:
-            self._zhat = self._integrator.advance(self._zhat, u, h)
+        periods = int(periods) if self._loop.samples else 1  # nothing to hold before the first
+        return self._loop.update(tip, periods)
 
 
-def rk4_classic(derivative, z: np.ndarray, u, h: float) -> np.ndarray:
-    """One classical RK4 step of ``z' = derivative(z, u)`` with ``u`` held."""
-    k1 = derivative(z, u)
-    k2 = derivative(z + 0.5 * h * k1, u)
-    k3 = derivative(z + 0.5 * h * k2, u)
-    k4 = derivative(z + h * k3, u)
-    return z + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+def measure_update_cost(design: ControllerDesign, sample_period: float,
+                        samples: int = 40) -> float:
+    """Wall time (s) of one :meth:`Controller.update`, the slowest of both stages' medians.
+
+    Measured on a scratch controller (coarse samples from the case's start, fine samples from
+    the target), so a live controller is not touched.
+    """
+    scratch = Controller(design, sample_period)
+    eq = design.equilibrium
+    tip = np.asarray(design.arm_case.target.cartesian, dtype=float)
+    costs = []
+    for theta, phi in ((design.arm_case.initial_theta, design.arm_case.initial_phi),
+                       (eq.theta, eq.phi)):
+        scratch.reset(theta, phi)
+        times = []
+        for _ in range(samples):
+            t0 = time.perf_counter()
+            scratch.update(tip)
+            times.append(time.perf_counter() - t0)
+        costs.append(float(np.median(times)))
+    return max(costs)
 
 
 # =============================================================================================

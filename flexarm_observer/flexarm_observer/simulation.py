@@ -54,6 +54,7 @@ from .controller import (
     accuracy_step,
     unified_step,
 )
+from .loops import loop_for
 
 SETTLING_BAND_DEG = 0.1
 MIN_DWELL_S = 1.0
@@ -477,7 +478,8 @@ def simulate(
         zs = np.empty((count + 1, z0.size))
         us = np.zeros((count + 1, 2))
         modes = np.zeros(count + 1, dtype=np.int8)
-        unheld = design.params.variant == LoopVariant.COARSE_UNHELD
+        spec = loop_for(design.params.variant)
+        unheld = spec.plant_applies_coarse_law
         law = design.coarse_law
         forcing = dynamics.forcing
 
@@ -492,9 +494,8 @@ def simulate(
         t0 = time.perf_counter()
         missed = {int(k) for k in missed_samples if int(k) > 0}
         u, mode, periods = (0.0, 0.0), COARSE, 1
-        # delay_compensated: the plant applies each command actuation_delay after its sample
-        delay_ns = (int(round(design.params.actuation_delay * 1e9))
-                    if design.params.variant == LoopVariant.DELAY_COMPENSATED else 0)
+        # the plant applies each command this long after its sample (0: zero-order hold)
+        delay_ns = int(round(spec.actuation_delay(design.params) * 1e9))
         dt_ns = int(round(dt * 1e9))
         in_flight: list[tuple[int, tuple[float, float]]] = []
         applied = (0.0, 0.0)

@@ -8,7 +8,8 @@ couple linearly, ``equations.md`` §8) the plant is the ``n``-element linear mod
 
     x_{k+1} = [[Phi_p, -Gamma_p C], [Gamma_delta H, Phi - Gamma_u C]] x_k,  x = [alpha; alpha-hat]
 
-Loop variants (:class:`~.config.LoopVariant`) add states: ``DELAY_U`` the held previous ``u``,
+Loop variants (:class:`~.config.LoopVariant`; each builds its own matrix,
+:meth:`~.loops.LoopSpec.loop_matrix`) add states: ``DELAY_U`` the held previous ``u``,
 ``DELAY_U_DELTA`` also the previous ``delta``; ``RK4_FINE`` / ``RK4_ALL`` replace ``Phi, Gamma``
 by one RK4 step. (``COARSE_UNHELD`` changes nothing near the target: same matrix as standard.)
 
@@ -37,8 +38,10 @@ import numpy as np
 from scipy.optimize import brentq
 
 from .config import ControllerParameters, LoopVariant
-from .controller import ControllerDesign, exact_step, rk4_step
+from .controller import ControllerDesign
+from .discretise import exact_step
 from .linear_model import LinearModel, linear_model
+from .loops import loop_for
 
 #: Equivalent continuous growth rate (1/s) above which the linear sampled loop counts as unstable.
 GROWTH_THRESHOLD = 0.05
@@ -67,54 +70,9 @@ def loop_matrix(
     dt: float,
     variant: LoopVariant | str = LoopVariant.STANDARD,
 ) -> np.ndarray:
-    """The one-sample transition matrix of the linearised sampled loop for ``channel`` (0 or 1)."""
-    variant = LoopVariant(variant)
-    if variant == LoopVariant.DELAY_COMPENSATED:
-        raise ValueError("the linear analysis has no delay_compensated loop (its state depends "
-                         "on actuation_delay); scan it with simulate")
-    a = (plant.A1, plant.A2)[channel]
-    b = (plant.B1, plant.B2)[channel]
-    h = (plant.H1, plant.H2)[channel]
-    c = design.control_gain[channel]
-    phi_p, gamma_p = zero_order_hold(a, b, dt)
-    m, g = design.fine_matrix[channel], design.fine_inputs[channel]
-    if variant in (LoopVariant.RK4_FINE, LoopVariant.RK4_ALL):
-        phi_o, gam = rk4_step(m, g, dt)
-        gu, gd = gam[:, 0], gam[:, 1]
-    elif variant == LoopVariant.ESTIMATOR_CLOSED:
-        step = design.fine_step(dt, "closed")
-        phi_o, gu, gd = step.phi[channel], step.gamma_u[channel], step.gamma_delta[channel]
-    else:
-        phi_o, gam = exact_step(m, g, dt)
-        gu, gd = gam[:, 0], gam[:, 1]
-    npl, ne = len(b), len(c)
-    if variant == LoopVariant.DELAY_U:
-        # x = [alpha, alpha-hat, v = u_{k-1}]
-        size = npl + ne + 1
-        out = np.zeros((size, size))
-        out[:npl, :npl] = phi_p
-        out[:npl, -1] = gamma_p
-        out[npl : npl + ne, :npl] = np.outer(gd, h)
-        out[npl : npl + ne, npl : npl + ne] = phi_o - np.outer(gu, c)
-        out[-1, npl : npl + ne] = -c
-        return out
-    if variant == LoopVariant.DELAY_U_DELTA:
-        # x = [alpha, alpha-hat, v = u_{k-1}, r = delta_{k-1}]
-        size = npl + ne + 2
-        out = np.zeros((size, size))
-        out[:npl, :npl] = phi_p
-        out[:npl, npl + ne] = gamma_p
-        out[npl : npl + ne, npl : npl + ne] = phi_o - np.outer(gu, c)
-        out[npl : npl + ne, npl + ne + 1] = gd
-        out[npl + ne, npl : npl + ne] = -c
-        out[npl + ne + 1, :npl] = h
-        return out
-    out = np.zeros((npl + ne, npl + ne))
-    out[:npl, :npl] = phi_p
-    out[:npl, npl:] = -np.outer(gamma_p, c)
-    out[npl:, :npl] = np.outer(gd, h)
-    out[npl:, npl:] = phi_o - np.outer(gu, c)
-    return out
+    """The one-sample transition matrix of the linearised sampled loop for ``channel`` (0 or 1)
+    at ``dt`` (s): the variant's own (:meth:`~.loops.LoopSpec.loop_matrix`)."""
+    return loop_for(variant).loop_matrix(plant, design, channel, dt)
 
 
 def continuous_loop_matrix(

@@ -10,6 +10,7 @@ written once. No ROS here.
 
 from __future__ import annotations
 
+import array
 import math
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -83,7 +84,7 @@ class ParameterSpec:
         kind = self.kind
         if kind is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
-        if kind is list and isinstance(value, tuple):
+        if kind is list and isinstance(value, tuple | array.array):
             value = list(value)
         if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
             raise ParameterError(

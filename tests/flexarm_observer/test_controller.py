@@ -112,7 +112,7 @@ def test_exact_discretisation_matches_expm_of_augmented(name, dt):
     for k in (0, 1):
         m = design.fine_matrix[k]
         size = m.shape[0]
-        b = (design.B1, design.B2)[k]
+        b = (design.linear.B1, design.linear.B2)[k]
         l_ = design.observer_gain[k]
         for _ in range(3):
             alpha = rng.normal(size=size) * 1e-2
@@ -177,7 +177,7 @@ def test_set_sample_period_rediscretises():
     controller.set_sample_period(0.004)
     assert controller.sample_period == 0.004
     expected = _design("fig10").fine_step(0.004)
-    np.testing.assert_array_equal(controller._step_for(1)["fine"].phi[0], expected.phi[0])
+    np.testing.assert_array_equal(controller._loop.fine.step(1).phi[0], expected.phi[0])
 
 
 def _closed_loop(controller: Controller, name: str, samples: int):
