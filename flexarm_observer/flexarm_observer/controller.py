@@ -318,6 +318,28 @@ class Controller:
             raise ValueError(f"deflection must be 'deflected' or 'undeformed', got {deflection!r}")
         self._loop.reset(zhat)
 
+    def resynchronise(self, tip_position, iterations: int = 30) -> tuple[float, float]:
+        """Restart in coarse control from a measured tip position (m): the estimator at rest in
+        static equilibrium at the joint angles whose deflected tip is there.
+
+        The joint angles solve ``tip_angles(static_state(theta, phi)) = tip angles of the
+        measurement`` (eqs 94-95) by fixed-point iteration from the measured tip angles (the
+        static sag only shifts them slightly). Returns ``(theta, phi)`` (rad).
+        """
+        tip = np.asarray(tip_position, dtype=float)
+        if tip.shape != (3,) or not np.all(np.isfinite(tip)) or not np.any(tip):
+            raise ValueError(f"tip position must be 3 finite numbers, not all 0, "
+                             f"got {tip_position!r}")
+        dyn = self._design.observer_dynamics
+        x, y, z = (float(v) for v in tip)
+        goal = (math.atan2(y, x), math.acos(max(-1.0, min(1.0, z / float(np.linalg.norm(tip))))))
+        theta, phi = goal
+        for _ in range(iterations):
+            at = dyn.tip_angles(dyn.static_state(theta, phi))
+            theta, phi = theta + (goal[0] - at[0]), phi + (goal[1] - at[1])
+        self.reset(theta, phi, "deflected")
+        return theta, phi
+
     # -- the sample ---------------------------------------------------------------------------
     def update(self, tip_position, periods: int = 1) -> ControlOutput:
         """One sample at ``t_k`` from the measured tip position (m); see the module docstring.

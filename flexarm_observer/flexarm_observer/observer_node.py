@@ -1,88 +1,115 @@
 """The ``observer`` node: the estimator and control law over DDS.
 
-``ros2 run flexarm_observer observer --ros-args --params-file figN.yaml``. A thin shell
-over :class:`flexarm_observer.controller.Controller` (used unchanged): each sample it feeds the
-measured tip position to ``Controller.update`` and publishes the joint accelerations it returns.
+``ros2 run flexarm_observer observer --ros-args --params-file figN.yaml``. A thin shell: the
+parameters are declared from the schemas (:data:`~.config.OBSERVER_SCHEMA`,
+:data:`NODE_SCHEMA`), each sample is :meth:`~.controller.Controller.update` (the library
+controller, unchanged), the sample timing is :mod:`~.sampling` (ROS-free).
 
 Topics (relative names)
-    subscribes ``tip_measurement`` (TipMeasurement); publishes ``joint_command``
-    (JointCommand) and ``observer_state`` (ObserverState).
+    subscribes ``tip_measurement`` (TipMeasurement) and ``plant_state`` (PlantState); publishes
+    ``joint_command`` (JointCommand), ``observer_state`` (ObserverState) and ``observer_ready``
+    (ObserverReady, reliable + transient local, depth 1).
 Service
     ``~/reset`` (flexarm_interfaces/srv/Reset): the estimator back to the case's initial state.
+Start handshake
+    On a WAITING ``plant_state`` with a new session ``S`` the observer initialises itself (plant
+    time 0: the case's initial estimate, as the offline loop starts; later: from the measured
+    tip position, in coarse control) and answers ``ObserverReady(S, ready=True)`` from that
+    callback, again every 0.5 s while the plant still waits. Its commands carry ``S``. On
+    shutdown it publishes ``ready=False``. A plant that publishes no state is still served
+    (session 0, the case's initial estimate).
 Timing modes (parameter ``timing_mode``, read-only)
     ``lockstep``: one sample per measurement (the command answers it; a measurement that is
     sent again gets the same command again). Run it with ``use_sim_time:=true``.
-    ``realtime``: the samples are the measurements on the grid ``t_0 + k dt`` of measurement
-    stamps (plant time, the plant's integration grid): each is sampled the moment it arrives,
-    so consecutive samples are exactly ``dt`` apart in plant time however the wall clock and
-    DDS jitter. A timer fires every ``sample_period`` as the watchdog: when the plant has gone
-    past a grid instant whose measurement never came, the newest measurement is sampled with
-    ``periods=k`` (``k - 1`` missed samples) and the grid restarts there. A sample whose
-    measurement is older than one period when its command goes out counts as late. Use a
+    ``realtime``: the samples are the measurements on the grid of measurement stamps, with a
+    watchdog timer every ``sample_period`` (:class:`~.sampling.SampleGrid`). Use a
     ``sample_period`` that is a multiple of the plant's measurement period.
-``sample_period`` (s) can change at runtime: the next sample uses it (the estimator is
-re-discretised by ``Controller.set_sample_period`` and, in realtime, the timer is re-armed).
-Values <= 0, NaN, above :data:`~flexarm_observer.controller.MAX_SAMPLE_PERIOD` or ones the
-estimator cannot discretise are refused with the reason.
+Faults
+    Measurements that are not plausible (tip far outside the arm's reach, stamped ahead of the
+    clock, out of order) are refused and counted. No measurement for ``measurement_timeout``
+    (realtime): the observer stops commanding (the plant holds or brakes), publishes an
+    ObserverState with mode HOLD, logs it, and resynchronises from the next measurement. No
+    plant state or measurement for ``plant_timeout``: the plant is lost; the same, logged as
+    an error.
+``sample_period`` (s) can change at runtime (:class:`~.sampling.SamplePeriodPolicy`): the next
+sample uses it. Refused: outside ``(0, MAX_SAMPLE_PERIOD]``, below a few times the measured
+update cost, or not discretisable; a period predicted unstable is accepted and the reply and the
+log name its predicted growth rate.
 """
 
 from __future__ import annotations
 
 import math
 import resource
+import signal
 import sys
+import threading
 import time
-from collections import deque
 from typing import Any
 
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from flexarm_interfaces.msg import JointCommand, ObserverState, TipMeasurement
+from flexarm_interfaces.msg import (
+    JointCommand,
+    ObserverReady,
+    ObserverState,
+    PlantState,
+    TipMeasurement,
+)
 from flexarm_interfaces.srv import Reset
 from flexarm_plant.case import arm_case_from_parameters
 from flexarm_plant.ros_support import (
     STATE_QOS,
     TIMING_MODES,
     control_qos,
-    declare,
     declare_arm_parameters,
     declare_priority,
+    declare_schema,
     doubles,
     run_node,
     time_msg,
     time_ns,
 )
+from flexarm_plant.schema import ParameterSpec, Schema
 
-from .config import ControllerParameters, LoopVariant, controller_parameters_from
-from .controller import FINE, MAX_SAMPLE_PERIOD, Controller, ControllerDesign
+from .config import OBSERVER_SCHEMA, controller_parameters_from
+from .controller import FINE, Controller, ControllerDesign, measure_update_cost
+from .loops import loop_for
+from .sampling import (
+    LockstepAnswers,
+    PlantLink,
+    SampleGrid,
+    SamplePeriodPolicy,
+    check_parameter_changes,
+    implausible_tip,
+)
 
+#: The node's own parameters (the controller's are :data:`~.config.OBSERVER_SCHEMA`).
+NODE_SCHEMA = Schema([
+    ParameterSpec("timing_mode", "realtime",
+                  "lockstep: one sample per measurement (use_sim_time); realtime: the "
+                  "measurement grid with a watchdog every sample_period",
+                  choices=TIMING_MODES, read_only=True),
+    ParameterSpec("measurement_timeout", 0.5,
+                  "realtime: no measurement for this long: stop commanding, report, and "
+                  "resynchronise from the next", unit="s", bounds=(0.001, 60.0)),
+    ParameterSpec("plant_timeout", 1.0,
+                  "no plant state or measurement for this long: the plant is lost (stop "
+                  "commanding, report)", unit="s", bounds=(0.01, 600.0)),
+    ParameterSpec("future_stamp_tolerance", 0.02,
+                  "realtime: measurements stamped later than the clock by more than this are "
+                  "refused", unit="s", bounds=(0.0, 10.0), read_only=True),
+])
 
-def _observer_parameter_table() -> list[tuple[str, Any, str, dict]]:
-    d = ControllerParameters()
-    return [
-        ("observer_elements", d.observer_elements, "beam elements n-hat of the observer model",
-         {"int_range": (1, 64)}),
-        ("coarse_gains", list(d.coarse_gains),
-         "coarse PD gains [c (1/s^2), d (1/s)], eqs (68)-(69)", {}),
-        ("control_shift", d.control_shift, "lambda_0 (1/s), eq (73)", {"fp_range": (0.0, 1e4)}),
-        ("observer_shift", d.observer_shift, "gamma_0 (1/s), eq (74)", {"fp_range": (0.0, 1e4)}),
-        ("control_decay", d.control_decay, "xi, eq (75)", {"fp_range": (0.0, 1e3)}),
-        ("observer_decay", d.observer_decay, "zeta, eq (76)", {"fp_range": (0.0, 1e3)}),
-        ("switch_threshold_deg", math.degrees(d.switch_threshold),
-         "theta^e = phi^e (deg): switch to fine control, eq (70)", {"fp_range": (0.0, 180.0)}),
-        ("estimator_nonlinear_coarse", d.estimator_nonlinear_coarse,
-         "keep N-hat in eq (67) during coarse control (nonlinear n-hat model)", {}),
-        ("unified", d.unified,
-         "offline only (plant and observer as one continuous system); the node always samples", {}),
-        ("actuation_delay", d.actuation_delay,
-         "delay_compensated: the plant applies a command this long after its measurement (s); "
-         "the plant's actuation_delay", {"fp_range": (0.0, 1.0)}),
-        ("loop_variant", d.variant.value,
-         "structure of the sampled loop (flexarm_observer.config.LoopVariant); "
-         "'coarse_unheld' is offline only", {}),
-    ]
+#: ObserverReady: the plant must see the newest one even if it subscribes later.
+READY_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: How often the plant watchdog looks (s).
+WATCHDOG_PERIOD = 0.1
 
 
 class ObserverNode(Node):
@@ -91,180 +118,232 @@ class ObserverNode(Node):
     def __init__(self, **kwargs: Any):
         super().__init__("observer", **kwargs)
         params = declare_arm_parameters(self)
-        for name, default, description, ranges in _observer_parameter_table():
-            params[name] = declare(self, name, default, description, read_only=True, **ranges)
-        self._mode = declare(
-            self, "timing_mode", "realtime",
-            "lockstep: one sample per measurement (use_sim_time); realtime: a timer every "
-            "sample_period", read_only=True, constraints="one of: lockstep, realtime")
-        if self._mode not in TIMING_MODES:
-            raise ValueError(f"timing_mode must be one of {TIMING_MODES}, got {self._mode!r}")
-        params["sample_period"] = declare(
-            self, "sample_period", ControllerParameters().sample_period,
-            "controller sample period dt (s); changes take effect at the next sample",
-            fp_range=(0.0, MAX_SAMPLE_PERIOD),
-            constraints=f"0 < dt <= {MAX_SAMPLE_PERIOD} s and the estimator must discretise it")
-        self._measurement_timeout = declare(
-            self, "measurement_timeout", 0.5,
-            "realtime: stop commanding when the newest measurement is older than this (s)",
-            fp_range=(0.001, 60.0))
+        params.update(declare_schema(self, OBSERVER_SCHEMA))
+        node = declare_schema(self, NODE_SCHEMA)
+        self._mode = node["timing_mode"]
         self.realtime_priority = declare_priority(self)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._case = arm_case_from_parameters(params)
         cparams = controller_parameters_from(params)
-        if cparams.variant == LoopVariant.COARSE_UNHELD:
-            raise ValueError("loop_variant 'coarse_unheld' is offline only (the plant would "
-                             "have to evaluate the control law)")
+        self._spec = loop_for(cparams.variant)
+        if not self._spec.online:
+            raise ValueError(f"loop_variant {cparams.variant.value!r} is offline only (the "
+                             "plant would have to evaluate the control law)")
         self._design = ControllerDesign.from_case(self._case, cparams)
+        self._policy = SamplePeriodPolicy(
+            self._design, measure_update_cost(self._design, cparams.sample_period))
+        verdict = self._policy.check(cparams.sample_period)
+        if verdict.refused:
+            raise ValueError(verdict.refused)
         self._ctl = Controller(self._design, cparams.sample_period)
         self._slide = float(self._design.equilibrium.slide)
-        self._period_ns = int(round(self._ctl.sample_period * 1e9))
+        self._reach = float(self._design.length + self._slide)
+
+        self._grid = SampleGrid(
+            round(self._ctl.sample_period * 1e9),
+            measurement_timeout_ns=round(node["measurement_timeout"] * 1e9),
+            future_tolerance_ns=round(node["future_stamp_tolerance"] * 1e9))
+        self._lockstep = LockstepAnswers()
+        self._link = PlantLink(timeout_ns=round(node["plant_timeout"] * 1e9))
+        self._resync = False  # lockstep: the next measurement resynchronises the estimator
+        self._reported_loss = False
 
         qos = control_qos(self._mode)
         self._cmd_pub = self.create_publisher(JointCommand, "joint_command", qos)
         self._state_pub = self.create_publisher(ObserverState, "observer_state", STATE_QOS)
+        self._ready_pub = self.create_publisher(ObserverReady, "observer_ready", READY_QOS)
         callback = (self._on_measurement_lockstep if self._mode == "lockstep"
                     else self._on_measurement_realtime)
         self._tip_sub = self.create_subscription(
             TipMeasurement, "tip_measurement", callback, control_qos(self._mode, subscription=True))
+        self.create_subscription(PlantState, "plant_state", self._on_plant_state, STATE_QOS)
         self.create_service(Reset, "~/reset", self._on_reset)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._cmd = JointCommand()
         self._cmd.header.frame_id = "observer"
         self._cmd.slide = self._slide
         self._state = ObserverState()
         self._state.header.frame_id = "observer"
+        self._ready = ObserverReady()
+        self._ready.header.frame_id = "observer"
         self._seq = 0
-        self._answered: int | None = None
-        self._missed = 0
-        self._late = 0
         self._counts = {"samples": 0, "resent_commands": 0, "invalid_measurements": 0,
                         "sample_period_changes": 0, "refused_sample_periods": 0, "resets": 0,
-                        "stale_ticks": 0, "off_grid_samples": 0}
+                        "handshakes": 0, "resynchronisations": 0, "plant_losses": 0}
         self._first_sample_wall: float | None = None
         self._last_sample_wall = 0.0
-        # realtime: recent measurements and the end of the current sample interval
-        self._recent: deque = deque(maxlen=64)
-        self._next_ns: int | None = None  # realtime: where the current sample interval ends
+        self._cpu_start: float | None = None
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._timer = None
         if self._mode == "realtime":
-            self._timer = self.create_timer(self._ctl.sample_period, self._on_tick,
-                                            clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self._cpu_start: float | None = None
+            self._timer = self.create_timer(self._ctl.sample_period, self._on_tick, clock=steady)
+        self.create_timer(WATCHDOG_PERIOD, self._on_watchdog, clock=steady)
+        self._closed = False
+        if threading.current_thread() is threading.main_thread():
+            # rclpy's own handlers invalidate the context at once, before the node could say
+            # that it is no longer ready: say it first, then stop the spin
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, self._on_signal)
         self.get_logger().info(
             f"observer ready: case {self._case.name}, {self._mode}, "
-            f"dt = {self._ctl.sample_period:g} s, "
+            f"dt = {self._ctl.sample_period:g} s ({verdict.note}), "
+            f"update cost {self._policy.update_cost * 1e6:.0f} us, "
             f"n-hat = {cparams.observer_elements}, slide d = {self._slide:.6g} m")
 
     # -- parameters
     def _on_set_parameters(self, parameters) -> SetParametersResult:
-        timeout = None
-        period = None
-        for p in parameters:
-            if p.name == "sample_period":
-                value = p.value
-                if not isinstance(value, float) or math.isnan(value):
-                    return self._refuse(f"sample_period must be a number, got {value!r}")
-                if not value > 0.0:
-                    return self._refuse(f"sample_period must be positive, got {value!r}")
-                if value > MAX_SAMPLE_PERIOD:
-                    return self._refuse(
-                        f"sample_period {value} s is above the bound {MAX_SAMPLE_PERIOD} s")
-                period = value
-            elif p.name == "measurement_timeout":
-                timeout = p.value
+        notes = []
+        refused, period = check_parameter_changes(
+            ((p.name, p.value) for p in parameters), self._policy, NODE_SCHEMA)
+        if refused:
+            return self._refuse(refused)
         if period is not None:
             try:
-                self._ctl.set_sample_period(period)  # re-discretise; refuses what it cannot use
+                self._ctl.set_sample_period(period.value)  # re-discretise
             except ValueError as error:
                 return self._refuse(str(error))
-            self._period_ns = int(round(period * 1e9))
+            self._grid.set_period(round(period.value * 1e9))
             if self._timer is not None:
-                self._timer.timer_period_ns = self._period_ns
+                self._timer.timer_period_ns = self._grid.period_ns
                 self._timer.reset()  # the next tick one new period from now
             self._counts["sample_period_changes"] += 1
-            self.get_logger().info(f"sample_period set to {period:g} s (next sample)")
-        if timeout is not None:
-            self._measurement_timeout = timeout
-        return SetParametersResult(successful=True)
+            message = f"sample_period set to {period.value:g} s (next sample): {period.note}"
+            (self.get_logger().warning if period.unstable else self.get_logger().info)(message)
+            notes.append(period.note)
+        for p in parameters:
+            if p.name == "measurement_timeout":
+                self._grid.measurement_timeout_ns = round(p.value * 1e9)
+            elif p.name == "plant_timeout":
+                self._link.timeout_ns = round(p.value * 1e9)
+        return SetParametersResult(successful=True, reason="; ".join(notes))
 
     def _refuse(self, reason: str) -> SetParametersResult:
         self._counts["refused_sample_periods"] += 1
         self.get_logger().warning(f"refused: {reason}")
         return SetParametersResult(successful=False, reason=reason)
 
+    # -- the handshake and the plant watchdog
+    def _on_plant_state(self, msg: PlantState) -> None:
+        action = self._link.on_plant_state(msg.status == PlantState.STATUS_WAITING,
+                                           msg.session, msg.time)
+        if action is None:
+            return
+        if action != PlantLink.REPUBLISH:
+            p = msg.tip_position
+            if action == PlantLink.START:
+                case = self._case
+                self._ctl.reset(case.initial_theta, case.initial_phi, case.initial_deflection)
+                how = "the case's initial estimate"
+            else:
+                try:
+                    theta, phi = self._ctl.resynchronise((p.x, p.y, p.z))
+                except ValueError as error:
+                    self.get_logger().error(f"cannot initialise from plant state: {error}")
+                    return
+                how = (f"the measured tip (theta {math.degrees(theta):.3f} deg, "
+                       f"phi {math.degrees(phi):.3f} deg), coarse control")
+            self._restart_sampling()
+            self._counts["handshakes"] += 1
+            self._ready.session = int(msg.session)
+            self._ready.plant_state_sequence = int(msg.sequence)
+            self._ready.plant_time = float(msg.time)
+            self._ready.loop_variant = self._spec.variant.value
+            self.get_logger().info(f"session {msg.session}: initialised from {how} at plant "
+                                   f"time {msg.time:g} s")
+        self._publish_ready(True)
+
+    def _publish_ready(self, ready: bool) -> None:
+        msg = self._ready
+        msg.ready = ready
+        msg.sample_period = self._ctl.sample_period
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._ready_pub.publish(msg)
+
+    def _restart_sampling(self) -> None:
+        self._grid.restart()
+        self._lockstep.restart()
+        self._resync = False
+        self._reported_loss = False
+        self._link.recover()
+
+    def _on_watchdog(self) -> None:
+        if self._link.plant_lost() and not self._reported_loss:
+            self._reported_loss = True
+            self._counts["plant_losses"] += 1
+            self._grid.lost = True  # realtime: the next measurement resynchronises
+            self._resync = True  # lockstep: likewise
+            self.get_logger().error(
+                f"plant lost: no plant state or measurement for "
+                f"{self._link.timeout_ns * 1e-9:g} s; no commands until it is back")
+            self._publish_hold()
+
     # -- lockstep
     def _on_measurement_lockstep(self, msg: TipMeasurement) -> None:
-        if self._answered is not None and msg.sequence <= self._answered:
-            if msg.sequence == self._answered:  # the plant asks again: same answer
-                self._cmd_pub.publish(self._cmd)
-                self._counts["resent_commands"] += 1
+        self._link.contact()
+        self._reported_loss = False
+        what = self._lockstep.classify(msg.sequence)
+        if what == LockstepAnswers.RESEND:  # the plant asks again: same answer
+            self._cmd_pub.publish(self._cmd)
+            self._counts["resent_commands"] += 1
+            return
+        if what == LockstepAnswers.IGNORE:
             return
         p = msg.tip_position
-        self._sample((p.x, p.y, p.z), msg.sequence, msg.header.stamp, 1, time_ns(msg.header.stamp))
+        tip = (p.x, p.y, p.z)
+        if not self._plausible(tip):
+            return
+        if self._resync:
+            self._resynchronise(tip)
+            self._resync = False
+        self._sample(tip, msg.sequence, msg.header.stamp, 1, time_ns(msg.header.stamp))
 
     # -- realtime
     def _on_measurement_realtime(self, msg: TipMeasurement) -> None:
         """A measurement on the sample grid is sampled at once (the sample instant is its stamp)."""
+        self._link.contact()
+        self._reported_loss = False
         p = msg.tip_position
-        stamp = time_ns(msg.header.stamp)
-        self._recent.append((stamp, msg.sequence, msg.header.stamp, (p.x, p.y, p.z)))
-        if self._next_ns is None:  # the first sample starts the grid
-            self._take(stamp, msg.sequence, msg.header.stamp, (p.x, p.y, p.z), 1)
+        tip = (p.x, p.y, p.z)
+        if not self._plausible(tip):
             return
-        j = self._grid_index(stamp)
-        if j:
-            self._take(stamp, msg.sequence, msg.header.stamp, (p.x, p.y, p.z), j)
-
-    def _grid_index(self, stamp: int) -> int:
-        """``j >= 1`` when ``stamp`` is the grid instant ``next + (j - 1) dt`` (to 1 us), else 0.
-
-        ``next`` is the instant the last sample's interval ends (its ``dt``: a new
-        ``sample_period`` takes effect from the next sample on, as in the offline loop).
-        """
-        offset = stamp - self._next_ns
-        if offset < -1000:
-            return 0
-        m, rest = divmod(max(offset, 0), self._period_ns)
-        if rest <= 1000:
-            return m + 1
-        if self._period_ns - rest <= 1000:
-            return m + 2
-        return 0
+        sample = self._grid.measurement(time_ns(msg.header.stamp), msg.sequence, tip)
+        if sample is not None:
+            self._take(sample, msg.header.stamp)
 
     def _on_tick(self) -> None:
         """Every sample period: the watchdog for a sample whose measurement did not come."""
-        if self._next_ns is None or not self._recent:
-            return
-        newest = self._recent[-1]
-        if time.time_ns() - newest[0] > self._measurement_timeout * 1e9:
-            self._counts["stale_ticks"] += 1
-            return
-        if newest[0] - self._next_ns > self._measurement_gap():
-            # the plant went past the next grid instant and that measurement never arrived
-            # (lost, or sample_period not a multiple of the measurement period): the newest
-            # measurement is sampled and the grid restarts at its stamp
-            stamp, seq, stamp_msg, tip = newest
-            j = 1 + max(0, int(round((stamp - self._next_ns) / self._period_ns)))
-            self._counts["off_grid_samples"] += 1
-            self._take(stamp, seq, stamp_msg, tip, j)
+        was_lost = self._grid.lost
+        sample = self._grid.tick()
+        if self._grid.lost and not was_lost:
+            self.get_logger().warning(
+                f"no measurement for {self._grid.measurement_timeout_ns * 1e-9:g} s: no "
+                "commands; resynchronising from the next measurement")
+            self._publish_hold()
+        if sample is not None:
+            self._take(sample, time_msg(sample.measurement.stamp_ns))
 
-    def _measurement_gap(self) -> int:
-        if len(self._recent) < 2:
-            return self._period_ns
-        return max(1, self._recent[-1][0] - self._recent[-2][0])
+    def _take(self, sample, stamp_msg) -> None:
+        m = sample.measurement
+        if sample.resync:
+            self._resynchronise(m.tip)
+        self._sample(m.tip, m.sequence, stamp_msg, sample.periods, sample.now_ns)
 
-    def _take(self, stamp: int, seq: int, stamp_msg, tip, periods: int) -> None:
-        if periods > 1:
-            self._missed += periods - 1
-        now = time.time_ns()
-        if now - stamp > self._period_ns:
-            self._late += 1
-        # the grid goes on from this sample; Controller.update(periods) first runs the estimator
-        # over the missed periods with the command the plant held
-        self._next_ns = stamp + self._period_ns
-        self._sample(tip, seq, stamp_msg, periods, now)
+    def _plausible(self, tip) -> bool:
+        reason = implausible_tip(tip, self._reach)
+        if reason is None:
+            return True
+        self._counts["invalid_measurements"] += 1
+        if self._counts["invalid_measurements"] == 1:
+            self.get_logger().warning(f"ignored a measurement: {reason}")
+        return False
+
+    def _resynchronise(self, tip) -> None:
+        theta, phi = self._ctl.resynchronise(tip)
+        self._counts["resynchronisations"] += 1
+        self.get_logger().warning(
+            f"resynchronised from the measured tip: theta {math.degrees(theta):.3f} deg, "
+            f"phi {math.degrees(phi):.3f} deg, coarse control")
 
     # -- the sample
     def _sample(self, tip, sequence: int, stamp, periods: int, stamp_ns: int) -> None:
@@ -278,6 +357,7 @@ class ObserverNode(Node):
         cmd = self._cmd
         time_msg(stamp_ns, cmd.header.stamp)
         cmd.sequence = self._seq
+        cmd.session = self._link.session
         cmd.measurement_sequence = sequence
         cmd.measurement_stamp = stamp
         cmd.theta_acceleration = out.theta_acceleration
@@ -285,9 +365,9 @@ class ObserverNode(Node):
         fine = out.mode == FINE
         cmd.mode = JointCommand.MODE_FINE if fine else JointCommand.MODE_COARSE
         cmd.sample_period = self._ctl.sample_period
-        cmd.missed_samples = self._missed
+        cmd.missed_samples = self._grid.missed
         self._cmd_pub.publish(cmd)
-        self._answered = sequence
+        self._lockstep.answer(sequence)
         self._counts["samples"] += 1
         now = time.perf_counter()
         if self._first_sample_wall is None:
@@ -297,38 +377,41 @@ class ObserverNode(Node):
         if out.switched:
             self.get_logger().info(f"switched to fine control at t = {self._ctl.switch_time:.4f} s")
         if self._state_pub.get_subscription_count():
-            self._publish_state(out, cmd)
+            self._publish_state(cmd.mode, out.delta, cmd.header.stamp)
         self._seq += 1
 
-    def _publish_state(self, out, cmd: JointCommand) -> None:
+    def _publish_state(self, mode: int, delta, stamp) -> None:
         state = self._state
-        state.header.stamp = cmd.header.stamp
+        state.header.stamp = stamp
         state.sequence = self._seq
         alpha_1, alpha_2 = self._ctl.estimate
         state.estimate_theta = doubles(alpha_1)
         state.estimate_phi = doubles(alpha_2)
-        state.mode = cmd.mode
-        delta = out.delta
+        state.mode = mode
         state.delta[0], state.delta[1], state.delta[2] = (float(delta[0]), float(delta[1]),
                                                            float(delta[2]))
-        state.sample_period = cmd.sample_period
-        state.missed_samples = self._missed
-        state.late_samples = self._late
+        state.sample_period = self._ctl.sample_period
+        state.missed_samples = self._grid.missed
+        state.late_samples = self._grid.late
         self._state_pub.publish(state)
+
+    def _publish_hold(self) -> None:
+        """ObserverState with mode HOLD: the observer is not commanding."""
+        self._publish_state(JointCommand.MODE_HOLD, self._state.delta,
+                            self.get_clock().now().to_msg())
 
     # -- reset
     def _on_reset(self, request: Reset.Request, response: Reset.Response) -> Reset.Response:
         case = self._case
         self._ctl.reset(case.initial_theta, case.initial_phi, case.initial_deflection)
-        self._next_ns = None  # the next measurement starts a new grid
-        self._recent.clear()
+        self._grid.restart()  # the next measurement starts a new grid
         self._counts["resets"] += 1
         response.success = True
         response.message = "observer reset to the initial estimate (coarse control)"
         self.get_logger().info(response.message)
         return response
 
-    # -- report
+    # -- report and shutdown
     def report(self) -> dict:
         wall = (self._last_sample_wall - self._first_sample_wall
                 if self._first_sample_wall is not None else 0.0)
@@ -344,11 +427,33 @@ class ObserverNode(Node):
             "switch_time_s": self._ctl.switch_time,
             "sample_period_s": self._ctl.sample_period,
             "estimator_time_s": self._ctl.time,
-            "missed_samples": self._missed,
-            "late_samples": self._late,
+            "missed_samples": self._grid.missed,
+            "late_samples": self._grid.late,
             "wall_time_s": wall,
+            "session": self._link.session,
+            "update_cost_s": self._policy.update_cost,
             **self._counts,
+            **self._grid.counts,
         }
+
+    def _say_not_ready(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._link.session:
+                self._publish_ready(False)
+        except Exception:  # noqa: BLE001 - the context may already be gone
+            pass
+
+    def _on_signal(self, signum, frame) -> None:
+        self._say_not_ready()
+        raise KeyboardInterrupt
+
+    def destroy_node(self) -> None:
+        """Say ``ready = False`` (if the context is still valid), then tear down."""
+        self._say_not_ready()
+        super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> int:

@@ -242,3 +242,162 @@ def test_realtime_missed_measurements_hold_and_the_grid_goes_on(spawn, rclpy_con
     finally:
         h.close()
     assert child.stop() == 0, child.output()
+
+
+# -- the start handshake against a fake plant ---------------------------------------------------
+def _fake_plant(context, mode):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).with_name("_fake_plant.py")
+    spec = importlib.util.spec_from_file_location("_fake_plant", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.FakePlant(context, mode)
+
+
+def _lockstep_run(plant, child, controller, dynamics, integrator, z, session, first_seq, count,
+                  dt):
+    """``count`` lockstep samples from plant state ``z``: each command equals the library
+    controller's and carries ``session``. Returns the plant state after them."""
+    for k in range(first_seq, first_seq + count):
+        tip = dynamics.tip_position(z)
+        plant.measure(k, k * round(dt * 1e9), tip)
+
+        def answers(k=k):
+            return [c for c in plant.commands
+                    if c.measurement_sequence == k and c.session == session]
+
+        plant.spin_until(answers, 20.0, child)
+        cmd = answers()[0]
+        out = controller.update(tip)
+        assert (cmd.theta_acceleration, cmd.phi_acceleration) == (
+            out.theta_acceleration, out.phi_acceleration), f"sample {k}"
+        assert cmd.mode == (cmd.MODE_FINE if out.mode == "fine" else cmd.MODE_COARSE)
+        z = integrator.advance(z, (out.theta_acceleration, out.phi_acceleration), dt)
+    return z
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(180)
+def test_handshake_initialises_from_the_waiting_plant_and_resynchronises_on_a_new_session(
+        spawn, rclpy_context, tmp_path):
+    """WAITING at plant time 0 with session S: ready(S), the case's initial estimate (commands
+    equal the offline controller's bit for bit) and commands carry S; a new session at plant
+    time > 0: ready again, the estimate from the measured tip in coarse control; the ready
+    message is repeated while the plant waits; ready = False at shutdown."""
+    dt = 0.004
+    case, design, controller, dynamics, integrator = _offline(dt)
+    child = _start_observer(spawn, tmp_path, timing_mode="lockstep", sample_period=dt,
+                            use_sim_time=True)
+    plant = _fake_plant(rclpy_context, "lockstep")
+    try:
+        plant.spin_until(plant.matched, 30.0, child)
+        z = case.initial_state(dynamics)
+        first = plant.handshake(1234, 0.0, dynamics.tip_position(z), child=child)
+        assert first.plant_time == 0.0 and first.sample_period == dt
+        assert first.loop_variant == "standard"
+        z = _lockstep_run(plant, child, controller, dynamics, integrator, z, 1234, 0, 30, dt)
+
+        # a restarted plant: new session, the arm somewhere else at rest
+        z2 = dynamics.static_state(0.3, 1.2)
+        tip2 = dynamics.tip_position(z2)
+        before = len(plant.ready)
+        second = plant.handshake(98765, 2.5, tip2, child=child)
+        assert second.plant_time == 2.5 and second.plant_state_sequence > first.plant_state_sequence
+        theta, phi = controller.resynchronise(tip2)
+        assert theta == pytest.approx(0.3, abs=0.02) and phi == pytest.approx(1.2, abs=0.02)
+        # still waiting 0.6 s later: the ready message again
+        t_end = time.monotonic() + 0.7
+        while time.monotonic() < t_end:
+            plant.publish_state(98765, 2.5, tip2)
+            plant.spin(0.1)
+        assert sum(r.session == 98765 for r in plant.ready[before:]) >= 2
+        _lockstep_run(plant, child, controller, dynamics, integrator, z2, 98765, 0, 20, dt)
+        assert all(c.mode == c.MODE_COARSE for c in plant.commands[-20:])
+    finally:
+        plant.spin(0.1)
+        assert child.stop() == 0, child.output()
+        plant.spin(0.5)
+        ready = list(plant.ready)
+        plant.close()
+    assert "session 98765: initialised from the measured tip" in child.output()
+    assert ready[-1].ready is False and ready[-1].session == 98765, [
+        (r.session, r.ready) for r in ready[-3:]]
+
+
+def _feed_realtime(plant, first_seq, count, tip, forged=None, every_ns=1_000_000):
+    """Measurements every ``every_ns`` of wall time, stamped with it; ``forged``: {seq: (stamp
+    offset ns, tip)} replaces those."""
+    forged = forged or {}
+    t0 = time.time_ns()
+    for k in range(count):
+        target = t0 + k * every_ns
+        while time.time_ns() < target:
+            plant.spin(0.0002)
+        seq = first_seq + k
+        offset, this_tip = forged.get(seq, (0, tip))
+        plant.measure(seq, target + offset, this_tip)
+    plant.spin(0.2)
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(180)
+def test_realtime_refuses_forged_input_stops_on_a_lost_plant_and_resynchronises(
+        spawn, rclpy_context, tmp_path):
+    """Realtime against a fake plant: a measurement stamped 10 s ahead and a 1e30 m tip are
+    refused (the grid goes on); when the plant falls silent the observer stops commanding,
+    reports HOLD and logs it; measurements back: the estimator restarts from the measured tip
+    (the command equals the library controller's resynchronised from it); a new session:
+    ready again, its commands carry it."""
+    dt = 0.004
+    case, design, controller, dynamics, _ = _offline(dt)
+    child = _start_observer(spawn, tmp_path, timing_mode="realtime", sample_period=dt,
+                            measurement_timeout=0.2, plant_timeout=0.5)
+    plant = _fake_plant(rclpy_context, "realtime")
+    try:
+        plant.spin_until(plant.matched, 30.0, child)
+        tip = dynamics.tip_position(case.initial_state(dynamics))
+        plant.handshake(555, 0.0, tip, child=child)
+        time.sleep(0.3)
+        _feed_realtime(plant, 0, 200, tip, forged={40: (10 * 10**9, tip),
+                                                  60: (0, (1e30, 0.0, 0.0))})
+        first = [c for c in plant.commands if c.session == 555]
+        sequences = [c.measurement_sequence for c in first]
+        assert 40 not in sequences and 60 not in sequences
+        assert max(sequences) >= 150, sequences  # the forged stamp did not stop the grid
+        # (a refused grid measurement is a lost one: the watchdog samples the next off-grid)
+        assert sequences == sorted(set(sequences)), sequences
+        assert first[-1].missed_samples < 20  # not 2,500 phantom samples
+
+        # the plant falls silent: no commands, HOLD reported
+        count = len(plant.commands)
+        plant.spin(1.0)
+        assert len(plant.commands) == count
+        holds = [s for s in plant.states if s.mode == 2]
+        assert holds, "no HOLD observer_state"
+
+        # measurements back (a stalled plant resumed): restart from the measured tip
+        z2 = dynamics.static_state(0.2, 1.3)
+        tip2 = dynamics.tip_position(z2)
+        _feed_realtime(plant, 1000, 40, tip2)
+        resumed = [c for c in plant.commands[count:] if c.session == 555]
+        assert resumed and resumed[0].measurement_sequence == 1000
+        controller.resynchronise(tip2)
+        out = controller.update(tip2)
+        assert resumed[0].theta_acceleration == pytest.approx(out.theta_acceleration, rel=1e-12)
+        assert resumed[0].phi_acceleration == pytest.approx(out.phi_acceleration, rel=1e-12)
+        assert resumed[0].mode == resumed[0].MODE_COARSE
+
+        # a restarted plant: a new session
+        ready = plant.handshake(777, 4.2, tip2, child=child)
+        assert ready.plant_time == 4.2
+        _feed_realtime(plant, 0, 40, tip2)
+        assert any(c.session == 777 for c in plant.commands)
+    finally:
+        plant.close()
+        code = child.stop()
+    output = child.output()
+    assert code == 0, output
+    assert "plant lost" in output and "no measurement for 0.2 s" in output, output
+    assert "ignored a measurement" in output and "resynchronised from the measured tip" in output
