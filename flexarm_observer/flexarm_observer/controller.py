@@ -205,7 +205,7 @@ class ControllerDesign:
             phis.append(phi)
             gus.append(np.ascontiguousarray(gamma[:, 0]))
             gds.append(np.ascontiguousarray(gamma[:, 1]))
-        return FineStep(h * repeats, tuple(phis), tuple(gus), tuple(gds))
+        return FineStep(h * repeats, (phis[0], phis[1]), (gus[0], gus[1]), (gds[0], gds[1]))
 
 
 

@@ -153,7 +153,7 @@ class NonlinearCoarseEstimator:
     def discretise(self, dt: float) -> None:
         return None
 
-    def set_sample_period(self, dt: float, step: None = None) -> None:
+    def set_sample_period(self, dt: float, step: list | None = None) -> None:
         self._dt = dt
         _, h = self._integrator.steps_for(dt)
         self._integrator.scheme(h)  # warm the integrator's scheme for this interval

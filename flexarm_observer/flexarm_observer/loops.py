@@ -97,6 +97,10 @@ class _Loop:
         d = self.design
         return measurement_delta(tip, d.equilibrium, d.length)
 
+    def update(self, tip: np.ndarray, periods: int) -> ControlOutput:
+        """One sample at ``t_k`` from the measured tip position (m)."""
+        raise NotImplementedError
+
 
 class HeldLoop(_Loop):
     """The paper's sampled loop (eqs 84-87) and the variants that change its discretisation

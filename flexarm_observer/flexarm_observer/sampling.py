@@ -30,6 +30,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import Any
 
 from .config import sample_period_spec
 from .loops import loop_for
@@ -313,7 +314,7 @@ class SamplePeriodPolicy:
         self.design = design
         self.update_cost = float(update_cost)
         self.minimum = factor * self.update_cost
-        self._plant = None
+        self._plant: Any = None
 
     def check(self, value) -> PeriodVerdict:
         try:

@@ -109,7 +109,7 @@ class SimulationResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def summary_dict(self) -> dict[str, Any]:
-        """The JSON summary of issue 3 item 4 (exactly these fields)."""
+        """The JSON summary of a run (exactly these fields)."""
         return {
             "case": self.case,
             "sample_period_s": self.sample_period,

@@ -372,3 +372,30 @@ def test_delay_compensated_sample_times_follow_the_sample_period_changes():
     assert controller.time == pytest.approx(0.034)
     controller.update(tip, periods=2)  # one missed sample at the new dt
     assert controller.time == pytest.approx(0.034 + 0.03 + 0.03)
+
+
+@pytest.mark.parametrize(("theta", "phi"), [(0.0, math.pi / 2), (0.3, 1.2), (-1.0, 0.6)])
+def test_resynchronise_finds_the_joint_angles_of_a_deflected_tip(theta, phi):
+    """A tip measured on the observer's own static arm gives back its joint angles; the
+    controller restarts there, coarse, at time 0, at rest."""
+    design = _design("fig8")
+    controller = Controller(design, 0.004)
+    for _ in range(3):
+        controller.update([6.0, 0.5, -1.5])
+    dyn = design.observer_dynamics
+    tip = dyn.tip_position(dyn.static_state(theta, phi))
+    found = controller.resynchronise(tip)
+    assert found == pytest.approx((theta, phi), abs=1e-9)
+    assert controller.mode == "coarse" and controller.time == 0.0 and controller.samples == 0
+    est = controller.estimated_angles
+    assert est[:2] == pytest.approx((theta, phi), abs=1e-9) and est[2:] == (0.0, 0.0)
+    reference = Controller(design, 0.004)
+    reference.reset(*found)
+    for _ in range(5):  # from there on it is the controller reset to those angles
+        a, b = controller.update(tip), reference.update(tip)
+        assert (a.theta_acceleration, a.phi_acceleration) == (
+            b.theta_acceleration, b.phi_acceleration)
+    with pytest.raises(ValueError):
+        controller.resynchronise([0.0, 0.0, 0.0])
+    with pytest.raises(ValueError):
+        controller.resynchronise([math.nan, 1.0, 1.0])

@@ -270,3 +270,27 @@ def test_fuzz_parameter_callback_validation(changes):
             assert period is not None and period.refused is None
         elif name in NODE_SCHEMA:
             NODE_SCHEMA[name].validate(value)  # does not raise
+
+
+@cache
+def _controller():
+    from flexarm_observer.controller import Controller
+
+    return Controller(_policy().design, 0.004)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.tuples(*[st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                             st.floats(-8.0, 8.0)) for _ in range(3)]))
+def test_fuzz_a_plausible_tip_always_gives_a_finite_command(tip):
+    """The measurement path of the node: a tip the plausibility check passes never makes the
+    controller raise or command a non-finite acceleration; others are refused with a reason."""
+    design = _policy().design
+    reach = design.length + design.equilibrium.slide
+    reason = implausible_tip(tip, reach)
+    if reason is not None:
+        assert isinstance(reason, str) and reason
+        return
+    controller = _controller()
+    out = controller.update(tip)
+    assert math.isfinite(out.theta_acceleration) and math.isfinite(out.phi_acceleration)
