@@ -359,10 +359,11 @@ class Controller:
 
 def measure_update_cost(design: ControllerDesign, sample_period: float,
                         samples: int = 40) -> float:
-    """Wall time (s) of one :meth:`Controller.update`, the slowest of both stages' medians.
+    """CPU time (s) of one :meth:`Controller.update`: the larger of both stages' medians.
 
     Measured on a scratch controller (coarse samples from the case's start, fine samples from
-    the target), so a live controller is not touched.
+    the target), so a live controller is not touched. CPU time of this thread, not wall time,
+    so that other processes' load at start-up does not count as the observer's own cost.
     """
     scratch = Controller(design, sample_period)
     eq = design.equilibrium
@@ -373,9 +374,9 @@ def measure_update_cost(design: ControllerDesign, sample_period: float,
         scratch.reset(theta, phi)
         times = []
         for _ in range(samples):
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             scratch.update(tip)
-            times.append(time.perf_counter() - t0)
+            times.append(time.thread_time() - t0)
         costs.append(float(np.median(times)))
     return max(costs)
 
