@@ -209,7 +209,10 @@ class ObserverNode(Node):
                 self._timer.reset()  # the next tick one new period from now
             self._counts["sample_period_changes"] += 1
             message = f"sample_period set to {period.value:g} s (next sample): {period.note}"
-            (self.get_logger().warning if period.unstable else self.get_logger().info)(message)
+            if period.unstable:
+                self.get_logger().warning(message)
+            else:
+                self.get_logger().info(message)
             notes.append(period.note)
         for p in parameters:
             if p.name == "measurement_timeout":

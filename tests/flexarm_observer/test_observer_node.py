@@ -143,6 +143,12 @@ def test_lockstep_commands_equal_the_controller_and_sample_period_changes(
             assert words in result.reason, (value, result.reason)
         result = h.set_parameter(client, "observer_elements", 6)
         assert not result.successful and "read-only" in result.reason
+        # below what the observer can compute: refused; predicted unstable: accepted, named
+        result = h.set_parameter(client, "sample_period", 1e-6)
+        assert not result.successful and "update cost" in result.reason, result.reason
+        # (rclpy drops the reason of a successful set: the log names the growth rate)
+        assert h.set_parameter(client, "sample_period", 0.05).successful
+        assert h.set_parameter(client, "sample_period", 0.002).successful
         tip = dynamics.tip_position(z)
         h.measure(60, t_ns, tip)
         h.spin_until(lambda: len(h.commands) > 61, 10.0, child)
@@ -168,6 +174,13 @@ def test_lockstep_commands_equal_the_controller_and_sample_period_changes(
     finally:
         h.close()
     assert child.stop() == 0, child.output()
+    output = child.output()
+    assert "sample_period set to 0.05 s (next sample): linearised loop predicted unstable" in output
+    from flexarm_observer.sampling import SamplePeriodPolicy
+
+    rate = SamplePeriodPolicy(design, 0.0).predicted_growth_rate(0.05)
+    assert rate > 1.0 and f"growth rate {rate:.3g} 1/s" in output
+    assert "predicted stable at 0.002 s" in output
 
 
 def _realtime_measurements(spawn, rclpy_context, tmp_path, dt, count, skip=range(0)):
