@@ -108,6 +108,8 @@ NODE_SCHEMA = Schema([
 READY_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                        reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: Plant statuses after which its silence is expected (it stopped on purpose).
+_STOPPED = (PlantState.STATUS_HOLD, PlantState.STATUS_DIVERGED, PlantState.STATUS_FAULT)
 #: How often the plant watchdog looks (s).
 WATCHDOG_PERIOD = 0.1
 
@@ -229,7 +231,7 @@ class ObserverNode(Node):
     # -- the handshake and the plant watchdog
     def _on_plant_state(self, msg: PlantState) -> None:
         action = self._link.on_plant_state(msg.status == PlantState.STATUS_WAITING,
-                                           msg.session, msg.time)
+                                           msg.session, msg.time, msg.status in _STOPPED)
         if action is None:
             return
         if action != PlantLink.REPUBLISH:
@@ -318,7 +320,7 @@ class ObserverNode(Node):
         """Every sample period: the watchdog for a sample whose measurement did not come."""
         was_lost = self._grid.lost
         sample = self._grid.tick()
-        if self._grid.lost and not was_lost:
+        if self._grid.lost and not was_lost and not self._link.stopped:
             self.get_logger().warning(
                 f"no measurement for {self._grid.measurement_timeout_ns * 1e-9:g} s: no "
                 "commands; resynchronising from the next measurement")

@@ -234,12 +234,17 @@ class PlantLink:
         self._ready_ns: int | None = None
         self._contact_ns: int | None = None
         self.lost = False
+        self.stopped = False
 
     def contact(self) -> None:
         self._contact_ns = self.clock()
 
-    def on_plant_state(self, waiting: bool, session: int, plant_time: float) -> str | None:
+    def on_plant_state(self, waiting: bool, session: int, plant_time: float,
+                       stopped: bool = False) -> str | None:
+        """Read one plant state; ``stopped``: the plant says it has stopped on purpose (holding
+        at its stop time, diverged, faulted), so its silence from then on is no loss."""
         self.contact()
+        self.stopped = stopped
         if not waiting or session == 0:
             return None
         if session != self.session:
@@ -253,9 +258,9 @@ class PlantLink:
         return None
 
     def plant_lost(self) -> bool:
-        """True once no state or measurement has come for ``timeout_ns`` (latched until the
-        next contact's session starts again: :meth:`on_plant_state` or :meth:`recover`)."""
-        if not self.lost and self._contact_ns is not None:
+        """True once no state or measurement has come for ``timeout_ns`` unless the plant said
+        it stopped (latched until :meth:`recover`, e.g. on a new session)."""
+        if not self.lost and not self.stopped and self._contact_ns is not None:
             self.lost = self.clock() - self._contact_ns > self.timeout_ns
         return self.lost
 

@@ -202,6 +202,13 @@ def test_plant_link_handshake_and_watchdog():
     assert link.plant_lost()
     link.recover()
     assert not link.plant_lost()
+    # a plant that says it stopped (holding at its stop time, diverged, faulted) is not lost
+    assert link.on_plant_state(False, 9, 30.0, stopped=True) is None
+    clock.now = 5000 * MS
+    assert not link.plant_lost()
+    link.on_plant_state(False, 9, 30.0)
+    clock.now = 6100 * MS
+    assert link.plant_lost()
 
 
 def test_implausible_tips():
