@@ -55,6 +55,7 @@ from .controller import (
     accuracy_step,
     unified_step,
 )
+from .loops import loop_for
 
 SETTLING_BAND_DEG = 0.1
 MIN_DWELL_S = 1.0
@@ -108,7 +109,7 @@ class SimulationResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def summary_dict(self) -> dict[str, Any]:
-        """The JSON summary of issue 3 item 4 (exactly these fields)."""
+        """The JSON summary of a run (exactly these fields)."""
         return {
             "case": self.case,
             "sample_period_s": self.sample_period,
@@ -356,9 +357,8 @@ def _plant_actuation(params: ControllerParameters,
     """The plant's actuation model: the one given, else what the loop variant implies."""
     if actuation is not None:
         return actuation
-    if params.variant == LoopVariant.DELAY_COMPENSATED and params.actuation_delay > 0.0:
-        return FixedDelay(params.actuation_delay)
-    return ZeroOrderHold()
+    delay = loop_for(params.variant).actuation_delay(params)
+    return FixedDelay(delay) if delay > 0.0 else ZeroOrderHold()
 
 
 def _resolve(case, controller_params, damping, initial) -> tuple[ArmCase, ControllerParameters]:
@@ -482,7 +482,8 @@ def simulate(
         zs = np.empty((count + 1, z0.size))
         us = np.zeros((count + 1, 2))
         modes = np.zeros(count + 1, dtype=np.int8)
-        unheld = design.params.variant == LoopVariant.COARSE_UNHELD
+        spec = loop_for(design.params.variant)
+        unheld = spec.plant_applies_coarse_law
         law = design.coarse_law
 
         def pd_law(s):
