@@ -15,8 +15,15 @@
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>std_srvs</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-threadpoolctl</exec_depend>
+  <!-- bag reading and writing (PyPI: rosbags) -->
+  <exec_depend>python3-rosbags</exec_depend>
   <exec_depend>flexarm_plant</exec_depend>
   <exec_depend>flexarm_observer</exec_depend>
   <exec_depend>launch</exec_depend>

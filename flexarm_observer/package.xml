@@ -17,6 +17,8 @@
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-mpmath</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>flexarm_plant</exec_depend>
 
   <test_depend>python3-pytest</test_depend>

@@ -22,8 +22,8 @@ def _start_observer(spawn, tmp_path, **observer):
 
 
 def _offline(dt):
+    from flexarm_bringup.cases import load_case
     from flexarm_observer.controller import Controller, ControllerDesign
-    from flexarm_observer.simulation import load_case
     from flexarm_plant.dynamics import ArmDynamics
     from flexarm_plant.integrator import PlantIntegrator, accuracy_step
 

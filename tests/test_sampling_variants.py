@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from flexarm_bringup.cases import load_case
 from flexarm_observer.config import LoopVariant
 from flexarm_observer.controller import ControllerDesign
-from flexarm_observer.simulation import load_case, simulate
+from flexarm_observer.simulation import simulate
 from flexarm_observer.stability import continuous_loop_matrix, loop_matrix, plant_linear_model
 
 
@@ -42,15 +43,17 @@ def test_estimator_closed_differs_from_standard_only_in_the_estimator(fig8):
 
 
 def test_fig8_at_10ms_diverges_only_with_the_closed_estimator():
-    standard = simulate("fig8", sample_period=0.01, duration=12.0)
-    closed = simulate("fig8", sample_period=0.01, duration=12.0, variant="estimator_closed")
+    standard = simulate(*load_case("fig8"), sample_period=0.01, duration=12.0)
+    closed = simulate(*load_case("fig8"), sample_period=0.01, duration=12.0,
+                      variant="estimator_closed")
     assert standard.converged and not standard.diverged
     assert closed.diverged and not closed.converged
 
 
 def test_fig8_at_4ms_settles_later_with_the_closed_estimator():
-    standard = simulate("fig8", sample_period=0.004, duration=14.0)
-    closed = simulate("fig8", sample_period=0.004, duration=14.0, variant="estimator_closed")
+    standard = simulate(*load_case("fig8"), sample_period=0.004, duration=14.0)
+    closed = simulate(*load_case("fig8"), sample_period=0.004, duration=14.0,
+                      variant="estimator_closed")
     assert standard.converged and closed.converged
     assert closed.settling_time_s > standard.settling_time_s + 2.0
     assert math.isfinite(closed.final_tip_error_m)

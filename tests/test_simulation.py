@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from flexarm_bringup.cases import load_case
 from flexarm_observer.config import LoopVariant
 from flexarm_observer.controller import COARSE, FINE, ControllerDesign, UnifiedLoop
-from flexarm_observer.simulation import load_case, settling_time, simulate
+from flexarm_observer.simulation import settling_time, simulate
 from flexarm_observer.stability import (
     continuous_loop_matrix,
     find_critical_sample_period,
@@ -46,7 +47,8 @@ def _design(name: str, variant: str = "standard") -> ControllerDesign:
 
 
 def test_fig8_sampled_at_4ms_converges():
-    result = simulate("fig8", sample_period=0.004, duration=30.0, design=_design("fig8"))
+    result = simulate(load_case("fig8")[0], sample_period=0.004, duration=30.0,
+                      design=_design("fig8"))
     print(
         f"\nfig8 dt=4 ms: settling {result.settling_time_s:.3f} s, "
         f"switch {result.switch_time_s:.3f} s, "
@@ -65,10 +67,10 @@ def test_missed_samples_hold_the_last_command_and_the_loop_still_settles():
     periods passed) in coarse and in fine control: the estimate stays on the plant's time, so
     Fig 8 at 4 ms settles close to the undisturbed run."""
     dt = 0.004
-    clean = simulate("fig8", sample_period=dt, duration=9.0)
-    every_7th = simulate("fig8", sample_period=dt, duration=9.0,
+    clean = simulate(*load_case("fig8"), sample_period=dt, duration=9.0)
+    every_7th = simulate(*load_case("fig8"), sample_period=dt, duration=9.0,
                          missed_samples=range(7, 2250, 7))
-    bursts = simulate("fig8", sample_period=dt, duration=9.0,
+    bursts = simulate(*load_case("fig8"), sample_period=dt, duration=9.0,
                       missed_samples=[*range(150, 186), *range(625, 635)])
     for run in (every_7th, bursts):
         assert run.converged and not run.diverged
@@ -101,8 +103,8 @@ def test_delay_compensated_loop():
 
 def test_runs_are_bit_identical():
     kwargs = dict(sample_period=0.01, duration=12.0, design=_design("fig10"))
-    a = simulate("fig10", **kwargs)
-    b = simulate("fig10", **kwargs)
+    a = simulate(load_case("fig10")[0], **kwargs)
+    b = simulate(load_case("fig10")[0], **kwargs)
     for field in (
         "t",
         "theta",
@@ -119,8 +121,8 @@ def test_runs_are_bit_identical():
     sa, sb = a.summary_dict(), b.summary_dict()
     sa.pop("wall_time_s"), sb.pop("wall_time_s")
     assert sa == sb
-    u1 = simulate("fig10", unified=True, duration=1.0, design=_design("fig10"))
-    u2 = simulate("fig10", unified=True, duration=1.0, design=_design("fig10"))
+    u1 = simulate(load_case("fig10")[0], unified=True, duration=1.0, design=_design("fig10"))
+    u2 = simulate(load_case("fig10")[0], unified=True, duration=1.0, design=_design("fig10"))
     assert np.array_equal(u1.tip, u2.tip) and np.array_equal(u1.u, u2.u)
 
 
@@ -183,7 +185,8 @@ def test_unified_loop_agrees_with_solve_ivp():
 
 
 def test_summary_and_outputs(tmp_path):
-    result = simulate("fig10", sample_period=0.01, duration=3.0, design=_design("fig10"))
+    result = simulate(load_case("fig10")[0], sample_period=0.01, duration=3.0,
+                      design=_design("fig10"))
     summary = result.summary_dict()
     assert set(summary) == SUMMARY_KEYS
     assert set(summary["final_state"]) == {"theta", "phi", "theta_dot", "phi_dot", "tip"}
@@ -198,13 +201,15 @@ def test_summary_and_outputs(tmp_path):
     assert header.startswith("t_s,theta_deg,phi_deg,theta_tip_deg,phi_tip_deg,tip_x_m")
     data = np.load(paths["npz"])
     assert np.array_equal(data["tip"], result.tip)
-    unified = simulate("fig10", unified=True, duration=0.5, design=_design("fig10"))
+    unified = simulate(load_case("fig10")[0], unified=True, duration=0.5,
+                       design=_design("fig10"))
     assert unified.summary_dict()["sample_period_s"] is None
 
 
 def test_divergence_is_detected_and_stops_the_run():
     result = simulate(
-        "fig8", sample_period=0.01, duration=30.0, design=_design("fig8", "delay_u_delta")
+        load_case("fig8")[0], sample_period=0.01, duration=30.0,
+        design=_design("fig8", "delay_u_delta"),
     )
     assert result.diverged and not result.converged
     assert result.settling_time_s is None and result.divergence_reason
@@ -263,7 +268,8 @@ def test_stability_report_format(tmp_path):
 
 def test_nonlinear_bisection_brackets_the_failure():
     result = find_critical_sample_period(
-        "fig8", variant="delay_u_delta", grid=(2e-3, 8e-3), tolerance=1e-3, duration=12.0
+        *load_case("fig8"), variant="delay_u_delta", grid=(2e-3, 8e-3), tolerance=1e-3,
+        duration=12.0,
     )
     assert result.last_converged is not None and result.first_failed == 8e-3
     assert result.last_converged < result.critical_sample_period <= result.last_converged + 1e-3

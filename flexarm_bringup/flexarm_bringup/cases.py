@@ -3,7 +3,9 @@
 Those ROS 2 parameter files are the single source of every case: the nodes
 read them through ``--params-file``, and the CLI and the tests through
 :func:`node_parameters`, which merges sections the way rcl does for one node
-(``/**`` first, then ``/**/<node>``, then ``<node>``). Pure Python, no ROS.
+(``/**`` first, then ``/**/<node>``, then ``<node>``), and :func:`load_case` (the plant case
+and the controller parameters the offline loop takes). Looking a case up by name happens here
+only. Pure Python, no ROS.
 """
 
 from __future__ import annotations
@@ -12,9 +14,13 @@ import os
 import re
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
+
+if TYPE_CHECKING:
+    from flexarm_observer.config import ControllerParameters
+    from flexarm_plant.case import ArmCase
 
 PACKAGE = "flexarm_bringup"
 _CASE_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
@@ -91,6 +97,10 @@ def node_parameters(name: str, node: str) -> dict[str, Any]:
     return merged
 
 
-def all_parameters(name: str) -> dict[str, dict[str, Any]]:
-    """Every section of a case file, as ``{section: parameters}``."""
-    return {key: dict(value) for key, value in _load(str(case_path(name))).items()}
+def load_case(name: str) -> tuple[ArmCase, ControllerParameters]:
+    """The plant case and the controller parameters of case ``name`` (or a YAML path)."""
+    from flexarm_observer.config import controller_parameters_from
+    from flexarm_plant.case import arm_case_from_parameters
+
+    arm_case = arm_case_from_parameters(node_parameters(name, "plant"))
+    return arm_case, controller_parameters_from(node_parameters(name, "observer"))

@@ -12,23 +12,21 @@ the plant's tip is then within 1e-5 m of a 16-times finer integration, e.g. Fig 
 9e-6 m, Fig 10 at 10 ms: 2e-7 m). The unified (continuous) loop is
 :class:`~.controller.UnifiedLoop` at :func:`~.controller.unified_step` (half the accuracy step).
 
-Definitions (used everywhere):
+Definitions: settling time, convergence and the summary are those of
+:mod:`~.trajectory` (a :class:`SimulationResult` is a :class:`~.trajectory.Trajectory`);
+**divergence** (:func:`divergence`): a non-finite state, a tip deflection ``|(U_y(n), U_z(n))|``
+above :data:`DIVERGENCE_DEFLECTION` times the beam length, or a joint-angle error above
+:data:`DIVERGENCE_ANGLE_DEG`; the run stops there with ``diverged = True``; **switch time**:
+the sample (sampled) or the instant inside the step (unified) of eq (70).
 
-* **settling time**: the last instant either tip angle (eqs 94-95) is outside the
-  :data:`SETTLING_BAND_DEG` = 0.1 degree band around its target (``theta^t``, ``phi^t``),
-  interpolated linearly between records; reported only when the run has *converged*, i.e. both
-  tip angles stay inside the band from then to the end and for at least :data:`MIN_DWELL_S`.
-* **divergence**: a non-finite state, a tip deflection ``|(U_y(n), U_z(n))|`` above
-  :data:`DIVERGENCE_DEFLECTION` times the beam length, or a joint-angle error above
-  :data:`DIVERGENCE_ANGLE_DEG`; the run stops there with ``diverged = True``.
-* **switch time**: the sample (sampled) or the instant inside the step (unified) of eq (70).
+A case is given as an :class:`~flexarm_plant.case.ArmCase` (and its controller parameters);
+looking a case file up by name is the bringup package's (``flexarm_bringup.cases.load_case``).
 
 Runs are deterministic (bit-identical reruns): fixed steps, no randomness, no threads.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -40,11 +38,11 @@ from typing import Any
 
 import numpy as np
 
-from flexarm_plant.case import ArmCase, arm_case_from_parameters
+from flexarm_plant.case import ArmCase
 from flexarm_plant.dynamics import ArmDynamics
 from flexarm_plant.integrator import PlantIntegrator
 
-from .config import ControllerParameters, LoopVariant, controller_parameters_from
+from .config import ControllerParameters, LoopVariant
 from .controller import (
     COARSE,
     FINE,
@@ -54,9 +52,13 @@ from .controller import (
     accuracy_step,
     unified_step,
 )
+from .trajectory import (  # noqa: F401 - settling_time is re-exported for callers
+    MIN_DWELL_S,
+    SETTLING_BAND_DEG,
+    Trajectory,
+    settling_time,
+)
 
-SETTLING_BAND_DEG = 0.1
-MIN_DWELL_S = 1.0
 #: Tip deflection (multiple of the beam length) counted as divergence. Not 0.5: converging
 #: unified runs reach 0.17 l (Fig 6), 0.74 l (Fig 8), 0.52 l (Figs 9, 10) during the coarse swing
 #: (the paper's linear beam model far outside small deflections).
@@ -64,63 +66,29 @@ DIVERGENCE_DEFLECTION = 2.0
 DIVERGENCE_ANGLE_DEG = 90.0
 
 
-def load_case(name: str) -> tuple[ArmCase, ControllerParameters]:
-    """The plant case and the controller parameters of a shipped case file (``fig6``..``fig12``)."""
-    from flexarm_bringup.cases import node_parameters
+@dataclass(kw_only=True)
+class SimulationResult(Trajectory):
+    """One offline closed-loop run: its :class:`~.trajectory.Trajectory` plus the run's facts.
 
-    arm_case = arm_case_from_parameters(node_parameters(name, "plant"))
-    params = controller_parameters_from(node_parameters(name, "observer"))
-    return arm_case, params
+    ``u`` is held from ``t_k`` (sampled) or taken at ``t_k`` (unified). The summary fields
+    (``converged``, ``settling_time_s``, ``final_tip_error_m``, ``final_state``) are those of
+    :meth:`~.trajectory.Trajectory.summarize`, kept as attributes.
+    """
 
-
-@dataclass
-class SimulationResult:
-    """Time series and summary of one closed-loop run (SI units; angles in rad)."""
-
-    case: str
-    sample_period: float | None
-    variant: str
-    t: np.ndarray
-    theta: np.ndarray
-    phi: np.ndarray
-    theta_dot: np.ndarray
-    phi_dot: np.ndarray
-    theta_tip: np.ndarray
-    phi_tip: np.ndarray
-    tip: np.ndarray  # (K, 3)
-    mode: np.ndarray  # 0 coarse, 1 fine
-    u: np.ndarray  # (K, 2), u held from t_k (sampled) / at t_k (unified)
-    target: np.ndarray  # (3,) target tip position
-    target_angles: tuple[float, float]  # (theta^t, phi^t)
-    joint_targets: tuple[float, float]  # (theta^f, phi^f)
+    joint_targets: tuple[float, float]  # (theta^f, phi^f), rad
     converged: bool
-    diverged: bool
     divergence_reason: str | None
     settling_time_s: float | None
-    switch_time_s: float | None
     final_tip_error_m: float
     final_state: dict[str, Any]
-    samples: int
-    wall_time_s: float
     startup_time_s: float
     duration_s: float
     max_step_s: float
     extra: dict[str, Any] = field(default_factory=dict)
 
     def summary_dict(self) -> dict[str, Any]:
-        """The JSON summary of issue 3 item 4 (exactly these fields)."""
-        return {
-            "case": self.case,
-            "sample_period_s": self.sample_period,
-            "converged": bool(self.converged),
-            "diverged": bool(self.diverged),
-            "settling_time_s": self.settling_time_s,
-            "switch_time_s": self.switch_time_s,
-            "final_tip_error_m": _finite_or_none(self.final_tip_error_m),
-            "final_state": self.final_state,
-            "samples": int(self.samples),
-            "wall_time_s": float(self.wall_time_s),
-        }
+        """The JSON summary of ``flexarm simulate`` (:meth:`~.trajectory.Trajectory.summarize`)."""
+        return self.summarize()
 
     @property
     def stem(self) -> str:
@@ -134,40 +102,7 @@ class SimulationResult:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         paths = {k: out / f"{self.stem}.{k}" for k in ("csv", "npz", "png", "json")}
-        deg = np.degrees
-        with open(paths["csv"], "w", newline="", encoding="utf-8") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(
-                [
-                    "t_s",
-                    "theta_deg",
-                    "phi_deg",
-                    "theta_tip_deg",
-                    "phi_tip_deg",
-                    "tip_x_m",
-                    "tip_y_m",
-                    "tip_z_m",
-                    "mode",
-                    "u_theta_rad_s2",
-                    "u_phi_rad_s2",
-                ]
-            )
-            for i in range(len(self.t)):
-                writer.writerow(
-                    [
-                        f"{self.t[i]:.9g}",
-                        f"{deg(self.theta[i]):.12g}",
-                        f"{deg(self.phi[i]):.12g}",
-                        f"{deg(self.theta_tip[i]):.12g}",
-                        f"{deg(self.phi_tip[i]):.12g}",
-                        f"{self.tip[i, 0]:.12g}",
-                        f"{self.tip[i, 1]:.12g}",
-                        f"{self.tip[i, 2]:.12g}",
-                        FINE if self.mode[i] else COARSE,
-                        f"{self.u[i, 0]:.12g}",
-                        f"{self.u[i, 1]:.12g}",
-                    ]
-                )
+        self.write_csv(paths["csv"])
         np.savez_compressed(
             paths["npz"],
             t=self.t,
@@ -186,161 +121,6 @@ class SimulationResult:
             json.dump(self.summary_dict(), handle, indent=2)
         self.plot(paths["png"])
         return paths
-
-    def plot(self, path: str | os.PathLike) -> None:
-        """Paper style: joint angles (solid), tip angles (solid with marks) vs time, degrees."""
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        deg = np.degrees
-        fig, ax = plt.subplots(figsize=(7.0, 4.6), dpi=120)
-        every = max(1, len(self.t) // 40)
-        ax.plot(self.t, deg(self.theta), "k-", lw=1.2, label=r"$\theta$ (joint)")
-        ax.plot(self.t, deg(self.phi), "b-", lw=1.2, label=r"$\phi$ (joint)")
-        ax.plot(
-            self.t,
-            deg(self.theta_tip),
-            "k-",
-            lw=0.8,
-            marker="o",
-            ms=3.5,
-            markevery=every,
-            mfc="none",
-            label=r"$\theta_{tip}$",
-        )
-        ax.plot(
-            self.t,
-            deg(self.phi_tip),
-            "b-",
-            lw=0.8,
-            marker="^",
-            ms=3.5,
-            markevery=every,
-            mfc="none",
-            label=r"$\phi_{tip}$",
-        )
-        for value in self.target_angles:
-            ax.axhline(deg(value), color="0.6", lw=0.6, ls=":")
-        if self.switch_time_s is not None:
-            ax.axvline(self.switch_time_s, color="r", lw=0.6, ls="--", label="switch to fine")
-        if self.settling_time_s is not None:
-            ax.axvline(
-                self.settling_time_s,
-                color="g",
-                lw=0.6,
-                ls="--",
-                label=f"settled ({SETTLING_BAND_DEG:g}$^\\circ$)",
-            )
-        timing = (
-            "unified"
-            if self.sample_period is None
-            else f"$\\Delta t$ = {self.sample_period * 1e3:g} ms"
-        )
-        ax.set_title(f"{self.case}: joint and tip angles ({timing})")
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel("angle (deg)")
-        ax.set_xlim(self.t[0], self.t[-1])
-        ax.grid(True, lw=0.3)
-        ax.legend(fontsize=8, loc="best")
-        fig.tight_layout()
-        fig.savefig(path)
-        plt.close(fig)
-
-
-def _finite_or_none(value: float) -> float | None:
-    return float(value) if value is not None and math.isfinite(value) else None
-
-
-def settling_time(
-    t: np.ndarray,
-    theta_tip: np.ndarray,
-    phi_tip: np.ndarray,
-    target: tuple[float, float],
-    band_deg: float = SETTLING_BAND_DEG,
-    min_dwell: float = MIN_DWELL_S,
-) -> float | None:
-    """Settling time (s) per the module definition, or ``None`` if the run did not settle."""
-    band = math.radians(band_deg)
-    err = np.maximum(np.abs(theta_tip - target[0]), np.abs(phi_tip - target[1])) - band
-    if not np.all(np.isfinite(err)):
-        return None
-    outside = np.nonzero(err > 0)[0]
-    if len(outside) == 0:
-        ts = float(t[0])
-    else:
-        last = int(outside[-1])
-        if last == len(t) - 1:
-            return None
-        e0, e1 = err[last], err[last + 1]  # e0 > 0 >= e1
-        frac = e0 / (e0 - e1) if e0 != e1 else 1.0
-        ts = float(t[last] + frac * (t[last + 1] - t[last]))
-    if t[-1] - ts < min(min_dwell, 0.5 * (t[-1] - t[0])):
-        return None
-    return ts
-
-
-def summarize_series(
-    case: str,
-    t,
-    theta,
-    phi,
-    theta_dot,
-    phi_dot,
-    theta_tip,
-    phi_tip,
-    tip,
-    *,
-    sample_period: float | None,
-    switch_time_s: float | None,
-    diverged: bool,
-    samples: int,
-    wall_time_s: float,
-    target=None,
-) -> dict[str, Any]:
-    """The summary of one run from its time series: the one definition used everywhere.
-
-    ``flexarm simulate``, the DDS runner and ``flexarm analyze`` (on a bag) all call this, so
-    converged / settling time / final tip error mean the same thing for each. Series are
-    ``(K,)`` arrays (SI, rad), ``tip`` is ``(K, 3)`` (m). ``target`` is the
-    :class:`~flexarm_plant.equilibrium.Target`; default: the one of case file ``case``.
-    Returns exactly the fields of :meth:`SimulationResult.summary_dict`.
-    """
-    if target is None:
-        arm_case, _ = load_case(case)
-        target = arm_case.target
-    t = np.asarray(t, dtype=float)
-    tip = np.asarray(tip, dtype=float).reshape(-1, 3)
-    goal = np.asarray(target.cartesian, dtype=float)
-    angles = (float(target.theta), float(target.phi))
-    ts = None
-    if not diverged and len(t) > 1:
-        ts = settling_time(t, np.asarray(theta_tip, float), np.asarray(phi_tip, float), angles)
-    tip_end = tip[-1] if len(tip) else np.full(3, math.nan)
-
-    def last(values) -> float | None:
-        values = np.asarray(values, dtype=float)
-        return _finite_or_none(values[-1]) if len(values) else None
-
-    return {
-        "case": case,
-        "sample_period_s": None if sample_period is None else float(sample_period),
-        "converged": ts is not None,
-        "diverged": bool(diverged),
-        "settling_time_s": ts,
-        "switch_time_s": None if switch_time_s is None else float(switch_time_s),
-        "final_tip_error_m": _finite_or_none(float(np.linalg.norm(tip_end - goal))),
-        "final_state": {
-            "theta": last(theta),
-            "phi": last(phi),
-            "theta_dot": last(theta_dot),
-            "phi_dot": last(phi_dot),
-            "tip": [_finite_or_none(x) for x in tip_end],
-        },
-        "samples": int(samples),
-        "wall_time_s": float(wall_time_s),
-    }
 
 
 def divergence(
@@ -362,12 +142,11 @@ def divergence(
 
 
 def _resolve(case, controller_params, damping, initial) -> tuple[ArmCase, ControllerParameters]:
-    if isinstance(case, str):
-        arm_case, params = load_case(case)
-    elif isinstance(case, ArmCase):
+    if isinstance(case, ArmCase):
         arm_case, params = case, ControllerParameters()
     else:
-        raise TypeError(f"case must be a case name or an ArmCase, got {type(case).__name__}")
+        raise TypeError(f"case must be an ArmCase (look a name up with "
+                        f"flexarm_bringup.cases.load_case), got {type(case).__name__}")
     if controller_params is not None:
         params = controller_params
     if damping is not None:
@@ -396,9 +175,10 @@ def simulate(
 
     Parameters
     ----------
-    case : str or ArmCase
-        A case name (its ``observer`` section gives the parameters) or an :class:`ArmCase`
-        (with default :class:`ControllerParameters` unless ``controller_params`` is given).
+    case : ArmCase
+        The plant case (with default :class:`ControllerParameters` unless
+        ``controller_params`` is given: a case file's come with it from
+        ``flexarm_bringup.cases.load_case``).
     sample_period : float, optional
         ``dt`` (s) of a sampled run. ``None``: as the parameters say (``unified``, else their
         ``sample_period``).
@@ -545,14 +325,8 @@ def simulate(
         tip_angles = np.array(
             [dynamics.tip_angles(z) if np.all(np.isfinite(z)) else (math.nan, math.nan) for z in zs]
         )
-    target_angles = (float(arm_case.target.theta), float(arm_case.target.phi))
     diverged = reason is not None
-    summary = summarize_series(
-        name, t, zs[:, 0], zs[:, 1], zs[:, 2], zs[:, 3], tip_angles[:, 0], tip_angles[:, 1],
-        tips, sample_period=dt_out, switch_time_s=switch, diverged=diverged, samples=samples,
-        wall_time_s=wall, target=arm_case.target,
-    )
-    return SimulationResult(
+    trajectory = Trajectory(
         case=name,
         sample_period=dt_out,
         variant=design.params.variant.value,
@@ -567,17 +341,21 @@ def simulate(
         mode=modes,
         u=us,
         target=np.asarray(arm_case.target.cartesian),
-        target_angles=target_angles,
-        joint_targets=targets,
-        converged=summary["converged"],
-        diverged=diverged,
-        divergence_reason=reason,
-        settling_time_s=summary["settling_time_s"],
+        target_angles=(float(arm_case.target.theta), float(arm_case.target.phi)),
         switch_time_s=switch,
-        final_tip_error_m=float(np.linalg.norm(tips[-1] - arm_case.target.cartesian)),
-        final_state=summary["final_state"],
+        diverged=diverged,
         samples=int(samples),
         wall_time_s=float(wall),
+    )
+    summary = trajectory.summarize()
+    return SimulationResult(
+        **vars(trajectory),
+        joint_targets=targets,
+        converged=summary["converged"],
+        divergence_reason=reason,
+        settling_time_s=summary["settling_time_s"],
+        final_tip_error_m=float(np.linalg.norm(tips[-1] - arm_case.target.cartesian)),
+        final_state=summary["final_state"],
         startup_time_s=float(startup),
         duration_s=float(t[-1]),
         max_step_s=float(used_step),

@@ -40,10 +40,11 @@ def cmd_analyze(args) -> int:
         result = analyze(args.bag, case=args.case, series=series)
         outputs = {}
         if args.csv:
-            outputs["csv"] = {k: str(v) for k, v in write_csv(series, args.csv).items()}
+            outputs["csv"] = {k: str(v) for k, v in
+                              write_csv(series, args.csv, case=args.case).items()}
         if args.plot:
             if series.plant and series.plant["sequence"].size:
-                plot(series, result, args.plot)
+                plot(series, args.plot, case=args.case)
                 outputs["plot"] = str(args.plot)
             else:
                 result.setdefault("warnings", []).append("no plant states: no plot")

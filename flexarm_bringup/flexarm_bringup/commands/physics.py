@@ -70,7 +70,8 @@ def cmd_cases(args) -> int:
                 o.get("coarse_gains"),
                 o.get("control_shift"),
                 o.get("observer_shift"),
-                "unified" if o.get("unified") else o.get("sample_period"),
+                "unified" if o.get("unified") else "sampled",
+                None if o.get("unified") else o.get("sample_period"),
             ]
         )
     print_table(
@@ -84,6 +85,7 @@ def cmd_cases(args) -> int:
             "c, d",
             "lambda_0",
             "gamma_0",
+            "loop",
             "dt (s)",
         ],
     )

@@ -3,10 +3,22 @@
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
 from ..output import print_json
+
+#: Where the full record lives, and where a partial run writes by default (git ignores out/).
+FULL_OUT = "docs"
+PARTIAL_OUT = "out/reproduce"
+
+
+def output_folder(out: str | None, partial: bool) -> Path:
+    """``--out``, else :data:`FULL_OUT` (full run) or :data:`PARTIAL_OUT` (partial run)."""
+    if out is not None:
+        return Path(out)
+    return Path(PARTIAL_OUT if partial else FULL_OUT)
 
 
 def _names(text: str | None) -> list[str] | None:
@@ -24,15 +36,17 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--out",
-        default="docs",
-        help="output folder: reproduction.json and figures/*.png (default docs); a partial run "
-        "(--quick, --only, --cases) writes reproduction_partial.json instead",
+        default=None,
+        help=f"output folder of the JSON record and figures/*.png (default: {FULL_OUT} for the "
+        f"full run, which writes reproduction.json; {PARTIAL_OUT} for a partial run (--quick, "
+        "--only, --cases), which writes reproduction_partial.json and is ignored by git)",
     )
     p.add_argument(
         "--quick",
         action="store_true",
         help="skip the long sections (coarse control only, nonlinear bisections) and "
-        "scan only the standard and estimator_closed loops at beta = 0",
+        f"scan only the standard and estimator_closed loops at beta = 0; writes "
+        f"{PARTIAL_OUT}/reproduction_partial.json and its figures unless --out is given",
     )
     p.add_argument(
         "--only",
@@ -64,13 +78,16 @@ def register(subparsers) -> None:
 def cmd_reproduce(args) -> int:
     from ..reproduce import markdown_tables, record_name, reproduce
 
-    out = Path(args.out)
     if args.markdown:
-        with open(out / "reproduction.json", encoding="utf-8") as handle:
+        with open(output_folder(args.out, False) / "reproduction.json", encoding="utf-8") as handle:
             print(markdown_tables(json.load(handle)))
         return 0
     t0 = time.perf_counter()
     sections, cases = _names(args.only), _names(args.cases)
+    name = record_name(args.quick, sections, cases)
+    out = output_folder(args.out, name != "reproduction.json")
+    print(f"flexarm reproduce: writing {out / name} and {out / 'figures'}/*.png",
+          file=sys.stderr, flush=True)
     data = reproduce(
         out,
         quick=args.quick,
@@ -83,6 +100,5 @@ def cmd_reproduce(args) -> int:
         print_json(data)
     else:
         print(markdown_tables(data))
-        name = record_name(args.quick, sections, cases)
         print(f"wrote {out / name} and {out / 'figures'} in {elapsed:.0f} s")
     return 0

@@ -137,8 +137,7 @@ def cmd_run(args) -> int:
     progress = Progress() if show else None
     try:
         result = run_graph(config, domain_id=args.domain_id, work_dir=args.work_dir,
-                           wall_timeout=args.timeout, progress=progress, on_domain=on_domain,
-                           keep_monitor=bool(args.plot))
+                           wall_timeout=args.timeout, progress=progress, on_domain=on_domain)
     except GraphError as error:
         if progress:
             progress.close()
@@ -148,11 +147,8 @@ def cmd_run(args) -> int:
         if progress:
             progress.close()
     summary = dict(result.summary)
-    if args.plot:
-        from ..graph import plot_run
-
-        plot_run(config, result.monitor, args.plot, summary)
-        result.monitor.destroy()
+    if args.plot and result.trajectory is not None and len(result.trajectory.t):
+        result.trajectory.plot(args.plot)
     extra = {"mode": args.mode, "domain_id": result.domain_id, "work_dir": str(result.work_dir),
              "interrupted": result.interrupted,
              "bag": args.record, "plot": args.plot,

@@ -8,10 +8,14 @@ from pathlib import Path
 
 from ..output import print_json, print_mapping, print_table
 
-VARIANT_HELP = (
-    "loop structure: standard (eqs 84-87), delay_u, delay_u_delta, coarse_unheld, rk4_fine, "
-    "rk4_all (see docs/reproduction.md)"
-)
+
+def variant_help() -> str:
+    """Every loop variant the library knows, for ``--variant``'s help."""
+    from flexarm_observer.config import LoopVariant
+
+    names = ", ".join(v.value for v in LoopVariant)
+    return (f"loop structure, one of: {names} (default: the case's; standard = eqs 84-87; "
+            "see docs/reproduction.md)")
 
 
 def _positive(text: str) -> float:
@@ -30,6 +34,7 @@ def _dt_range(text: str) -> tuple[float, float, float]:
 
 
 def register(subparsers) -> None:
+    variants = variant_help()
     p = subparsers.add_parser("simulate", help="offline closed loop: 12-element plant + observer")
     p.add_argument("--case", required=True, help="case name (fig6 .. fig12)")
     p.add_argument("--dt", type=float, default=None,
@@ -39,7 +44,7 @@ def register(subparsers) -> None:
                    help="simulated time (s); default 30 (Figs 10/11: 40)")
     p.add_argument("--damping", type=float, default=None, help="plant damping ratio beta")
     p.add_argument("--initial", choices=["deflected", "undeformed"], default=None)
-    p.add_argument("--variant", default=None, help=VARIANT_HELP)
+    p.add_argument("--variant", default=None, help=variants)
     p.add_argument("--actuation-delay", type=float, default=None, metavar="S",
                    help="delay_compensated: the plant applies each command S after its sample "
                         "(default 0.004; flexarm run's realtime graph uses 0.012)")
@@ -52,7 +57,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("stability", help="linearised sampled loop: spectral radius vs dt")
     p.add_argument("--case", required=True)
     p.add_argument("--dt-range", default="0.0002:0.05:0.0002", help="A:B:STEP in seconds")
-    p.add_argument("--variant", default="standard", help=VARIANT_HELP)
+    p.add_argument("--variant", default="standard", help=variants)
     p.add_argument("--damping", type=float, default=None)
     p.add_argument("--plot", default=None, help="PNG of spectral radius vs dt")
     p.add_argument("--json", action="store_true")
@@ -67,12 +72,16 @@ def cmd_simulate(args) -> int:
     from flexarm_observer.simulation import simulate
     from flexarm_observer.stability import find_critical_sample_period
 
+    from ..cases import load_case
+
     if args.dt is not None:
         _positive(str(args.dt))
     duration = args.duration if args.duration is not None else default_duration(args.case)
     _positive(str(duration))
+    arm_case, case_params = load_case(args.case)
     if args.find_critical:
-        result = find_critical_sample_period(args.case, duration=duration, damping=args.damping,
+        result = find_critical_sample_period(arm_case, case_params, duration=duration,
+                                             damping=args.damping,
                                              initial=args.initial, variant=args.variant)
         record = result.to_dict()
         if args.json:
@@ -83,16 +92,14 @@ def cmd_simulate(args) -> int:
             print_table([[s["dt_s"], s["converged"], s["diverged"], s["settling_time_s"]]
                          for s in record["scan"]], ["dt (s)", "converged", "diverged", "t_s (s)"])
         return 0
-    controller_params = None
+    controller_params = case_params
     if args.actuation_delay is not None:
         from dataclasses import replace
 
-        from flexarm_observer.simulation import load_case
-
         if not 0.0 <= args.actuation_delay <= 1.0:
             raise ValueError(f"--actuation-delay must be in 0..1 s, got {args.actuation_delay}")
-        controller_params = replace(load_case(args.case)[1], actuation_delay=args.actuation_delay)
-    result = simulate(args.case, controller_params=controller_params, sample_period=args.dt,
+        controller_params = replace(case_params, actuation_delay=args.actuation_delay)
+    result = simulate(arm_case, controller_params=controller_params, sample_period=args.dt,
                       duration=duration, damping=args.damping, initial=args.initial,
                       variant=args.variant, unified=True if args.unified else None)
     record = result.summary_dict()
@@ -109,8 +116,11 @@ def cmd_simulate(args) -> int:
 def cmd_stability(args) -> int:
     from flexarm_observer.stability import stability_report
 
-    report = stability_report(args.case, _dt_range(args.dt_range), variant=args.variant,
-                              damping=args.damping)
+    from ..cases import load_case
+
+    arm_case, params = load_case(args.case)
+    report = stability_report(arm_case, _dt_range(args.dt_range), variant=args.variant,
+                              damping=args.damping, controller_params=params)
     if args.plot:
         report.plot(args.plot)
     record = report.to_dict()

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from flexarm_bringup import reproduce as rep
+from flexarm_bringup.cases import load_case
 from flexarm_bringup.cli import main
 from flexarm_observer.controller import ControllerDesign
-from flexarm_observer.simulation import load_case, settling_time, simulate
+from flexarm_observer.simulation import settling_time, simulate
 from flexarm_observer.stability import stability_report
 
 
@@ -79,7 +80,7 @@ def test_quick_run_writes_json_and_figure(fig6_quick):
 def test_fig6_row_equals_a_direct_simulation(fig6_quick):
     out, printed = fig6_quick
     (row,) = printed["figures"]
-    direct = simulate("fig6", duration=30.0)
+    direct = simulate(*load_case("fig6"), duration=30.0)
     summary = direct.summary_dict()
     ours = row["ours"]
     for key in (

@@ -9,6 +9,7 @@ import subprocess
 
 import pytest
 
+from conftest import REPO_ROOT
 from flexarm_bringup.cases import node_parameters
 from flexarm_plant.case import arm_case_from_parameters
 
@@ -61,7 +62,8 @@ def test_simulate_with_an_actuation_delay_matches_the_library():
     loop offline; a bad delay exits 2 with the reason."""
     from dataclasses import replace
 
-    from flexarm_observer.simulation import load_case, simulate
+    from flexarm_bringup.cases import load_case
+    from flexarm_observer.simulation import simulate
 
     record = json.loads(run("simulate", "--case", "fig8", "--dt", "0.004", "--duration", "9",
                             "--variant", "delay_compensated", "--actuation-delay", "0.012",
@@ -72,3 +74,30 @@ def test_simulate_with_an_actuation_delay_matches_the_library():
     assert record["settling_time_s"] == direct.settling_time_s
     bad = run("simulate", "--case", "fig8", "--actuation-delay", "2", check=False)
     assert bad.returncode == 2 and "--actuation-delay must be in 0..1 s" in bad.stderr
+
+
+def test_cases_table_keeps_the_loop_apart_from_dt():
+    lines = run("cases").stdout.splitlines()
+    header = lines[0].split()
+    loop, dt = header.index("loop"), header.index("(s)")  # "dt (s)" is the last column
+    assert dt == len(header) - 1
+    rows = {line.split()[0]: line.split() for line in lines[2:]}
+    assert rows["fig8"][-2] == "unified" and rows["fig8"][-1] == "-"
+    assert rows["fig12"][-2] == "sampled" and float(rows["fig12"][-1]) == pytest.approx(0.004)
+    assert loop < dt
+
+
+def test_simulate_help_lists_every_loop_variant():
+    from flexarm_observer.config import LoopVariant
+
+    text = " ".join(run("simulate", "--help").stdout.split())
+    for variant in LoopVariant:
+        assert variant.value in text, variant
+
+
+def test_reproduce_quick_says_where_it_writes_and_git_ignores_it(tmp_path):
+    text = " ".join(run("reproduce", "--help").stdout.split())
+    assert "out/reproduce/reproduction_partial.json" in text
+    ignored = subprocess.run(["git", "check-ignore", "-q", "out/reproduce/x.json"],
+                             cwd=REPO_ROOT, check=False)
+    assert ignored.returncode == 0

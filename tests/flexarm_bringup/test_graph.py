@@ -23,6 +23,7 @@ import types
 import pytest
 
 from conftest import REPO_ROOT
+from flexarm_bringup.cases import load_case
 
 CLI = [sys.executable, "-m", "flexarm_bringup.cli"]
 PRIORITY = ["--priority", "20"] if os.geteuid() == 0 else []
@@ -160,7 +161,7 @@ def test_lockstep_run_equals_simulate(spawn, ros_env, tmp_path):
                    "--work-dir", str(tmp_path / "run")], name="run")
     assert child.wait(timeout=200) == 0, child.output()
     run = _run_json(child)
-    offline = simulate("fig8", sample_period=dt, duration=duration).summary_dict()
+    offline = simulate(*load_case("fig8"), sample_period=dt, duration=duration).summary_dict()
     a, b = run["final_state"], offline["final_state"]
     for key in ("theta", "phi", "theta_dot", "phi_dot"):
         assert abs(a[key] - b[key]) <= 1e-9, key
@@ -239,7 +240,7 @@ def test_param_cli_refuses_invalid_sample_periods_and_the_run_goes_on(
     assert observer["refused_sample_periods"] >= 1  # (the range refusals are rclpy's own)
     assert observer["sample_period_changes"] == 0 and observer["sample_period_s"] == dt
     assert run["nodes"]["plant"]["plant_time_s"] == pytest.approx(duration)
-    offline = simulate("fig8", sample_period=dt, duration=duration).summary_dict()
+    offline = simulate(*load_case("fig8"), sample_period=dt, duration=duration).summary_dict()
     for key in ("theta", "phi", "theta_dot", "phi_dot"):  # unharmed: still the offline run
         assert abs(run["final_state"][key] - offline["final_state"][key]) <= 1e-9
     assert run["converged"] and run["settling_time_s"] == pytest.approx(
@@ -322,7 +323,7 @@ def test_realtime_converges_like_offline(spawn, ros_env, tmp_path):
     from dataclasses import replace
 
     from flexarm_bringup.graph import REALTIME_ACTUATION_DELAY
-    from flexarm_observer.simulation import load_case, simulate
+    from flexarm_observer.simulation import simulate
 
     dt, duration = 0.004, 9.0
     child = _realtime_fig8(spawn, tmp_path, duration, dt)

@@ -23,6 +23,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 
 from flexarm_bringup.bag_analysis import BagError, analyze, read_bag
 from flexarm_bringup.bag_types import make_typestore, message_definition
+from flexarm_bringup.cases import load_case
 
 TS = make_typestore()
 T = TS.types
@@ -320,7 +321,7 @@ def write_lockstep_bag(path: Path, result, storage: str = "mcap", prefix: str = 
 def offline_fig8():
     from flexarm_observer.simulation import simulate
 
-    return simulate("fig8", sample_period=0.004, duration=8.0)
+    return simulate(*load_case("fig8"), sample_period=0.004, duration=8.0)
 
 
 @pytest.fixture(scope="module")
@@ -472,10 +473,11 @@ def test_human_output(tmp_path):
 
 
 def test_nan_safe_percentiles():
-    from flexarm_bringup.bag_analysis import loop_timing
+    from flexarm_observer.trajectory import LoopTiming
 
-    timing = loop_timing(np.array([0, 1, 2]), np.array([0, 10**6, 2 * 10**6]),
-                         np.array([0, 10**6, 2 * 10**6]), np.array([0.001] * 3))
+    timing = LoopTiming.from_commands(np.array([0, 1, 2]), np.array([0, 10**6, 2 * 10**6]),
+                                      np.array([0, 10**6, 2 * 10**6]),
+                                      np.array([0.001] * 3)).summary()
     assert timing["period_p50_s"] == pytest.approx(0.001)
     assert timing["latency_p50_s"] is None
     assert math.isclose(timing["period_error_max_s"], 0.0, abs_tol=1e-15)
@@ -507,7 +509,7 @@ def test_lockstep_run_bag_equals_offline(tmp_path, ros_env):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     got = json.loads(proc.stdout)
-    want = simulate("fig8", sample_period=0.004, duration=7.0).summary_dict()
+    want = simulate(*load_case("fig8"), sample_period=0.004, duration=7.0).summary_dict()
     assert want["converged"]
     assert_same_summary(got, want)
     assert got["case"] == "fig8"  # from the bag's metadata (the runner's --meta)
