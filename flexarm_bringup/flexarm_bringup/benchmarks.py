@@ -3,7 +3,7 @@
 The manoeuvre is the start of the paper's coarse control: from rest (static
 deflection at theta = 0, phi = 90 deg) the joint accelerations follow the PD
 law of eqs (68)-(69) on the plant's joint angles (which the coarse-stage
-estimator tracks exactly, ``equations.md`` §10), recomputed every
+estimator tracks exactly in coarse control), recomputed every
 ``sample_period`` and held in between (zero-order hold).
 
 Both integrators run the same closed loop. The error of each is measured

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-#: The paper's reported numbers (``equations.md`` §16; the text of the paper).
+#: The paper's reported numbers (its text on Figs 6-10).
 PAPER_FIGURES: dict[str, dict[str, Any]] = {
     "fig6": {
         "phi_f_deg": 43.07,
