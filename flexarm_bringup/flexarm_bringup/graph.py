@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 import signal
 import tempfile
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -57,18 +58,29 @@ class RunResult:
     monitor: Monitor | None = None
     interrupted: bool = False
     trajectory: Any = None  # flexarm_observer.trajectory.Trajectory
+    #: what went wrong, or None: "interrupted", "plant died", "observer died", "diverged",
+    #: "recorder died", "start-up failed", "wall-clock timeout", "no plant states received"
+    fault: str | None = None
+    #: the error behind the fault (with the log tail of a process that died)
+    fault_detail: str | None = None
+    warnings: list[str] = field(default_factory=list)
 
 
 def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: str | None = None,
               wall_timeout: float | None = None, startup_timeout: float = 60.0,
               progress: Callable[[dict], None] | None = None,
               on_domain: Callable[[int, bool], None] | None = None,
-              keep_monitor: bool = False) -> RunResult:
+              keep_monitor: bool = False, keep_logs: bool = True) -> RunResult:
     """Start the graph, run ``config.duration`` of plant time, stop it, summarise what was received.
 
     The plant's ``stop_time`` is the duration (plant time: simulated in lockstep, wall in
     realtime), so the plant itself ends the loop exactly there; the runner waits for that (or for
     DIVERGED, or ``wall_timeout``) and then stops every process cleanly.
+
+    Whatever happens after the start (a node exits, the start-up times out, Ctrl-C or SIGTERM,
+    the recorder exits: the loop goes on without it), the processes are stopped and the result
+    carries the summary of what was received and :attr:`RunResult.fault`. Without
+    ``keep_logs`` a work directory this call created is removed at the end.
     """
     import rclpy
     from rclpy.context import Context
@@ -104,6 +116,17 @@ def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: st
     t_begin = time.monotonic()
     interrupted = False
     handlers = _terminate_as_interrupt()
+    fault: str | None = None
+    fault_detail: str | None = None
+    warnings: list[str] = []
+
+    def check() -> None:
+        for name in graph.check_alive(optional=("recorder",)):
+            message = (f"the {name} exited with {graph.processes[name].popen.returncode}; "
+                       "the loop went on without it")
+            if message not in warnings:
+                warnings.append(message)
+
     try:
         graph.start_recorder()
         graph.start_node("observer")
@@ -111,7 +134,7 @@ def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: st
         # the observer (and the recorder's control-topic subscriptions) before the plant
         while monitor.command_sub.get_publisher_count() < 1 or not graph.recorder_ready(
                 ("/joint_command", "/observer_state")):
-            graph.check_alive()
+            check()
             if time.monotonic() > deadline:
                 raise GraphError("the observer did not appear on the graph within "
                                  f"{startup_timeout:g} s:\n{graph.processes['observer'].tail()}")
@@ -119,7 +142,7 @@ def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: st
         graph.start_node("plant")
         start_plant(monitor, graph, executor, never, deadline, startup_timeout)
         while monitor.last_state is None or monitor.last_state.status != PlantState.STATUS_RUNNING:
-            graph.check_alive()
+            check()
             if time.monotonic() > deadline:
                 raise GraphError("the plant did not start running within "
                                  f"{startup_timeout:g} s:\n{graph.processes['plant'].tail()}")
@@ -129,26 +152,31 @@ def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: st
         next_progress = 0.0
         start_stamp: list = []
         done = False
-        try:
-            while not done:
-                executor.spin_until_future_complete(never, timeout_sec=0.05)
-                now = time.monotonic()
-                last = monitor.last_state
-                if last is not None and last.status != PlantState.STATUS_RUNNING:
-                    done = True  # finished (stop_time reached) or diverged
-                if now > wall_deadline:
-                    done = True
-                if progress is not None and (now >= next_progress or done):
-                    next_progress = now + 0.25
-                    progress(progress_info(monitor, now - t_run, config, target, start_stamp))
-                if not done:
-                    graph.check_alive()
-            # drain what is still in flight
-            drain_until = time.monotonic() + 0.3
-            while time.monotonic() < drain_until:
-                executor.spin_until_future_complete(never, timeout_sec=0.05)
-        except KeyboardInterrupt:  # Ctrl-C or SIGTERM while running: stop, then summarise
-            interrupted = True
+        while not done:
+            executor.spin_until_future_complete(never, timeout_sec=0.05)
+            now = time.monotonic()
+            last = monitor.last_state
+            if last is not None and last.status != PlantState.STATUS_RUNNING:
+                done = True  # finished (stop_time reached) or diverged
+            if now > wall_deadline:
+                done = True
+                fault = "wall-clock timeout"
+                fault_detail = f"the run did not end within {wall_timeout:g} s of wall time"
+            if progress is not None and (now >= next_progress or done):
+                next_progress = now + 0.25
+                progress(progress_info(monitor, now - t_run, config, target, start_stamp))
+            if not done:
+                check()
+        # drain what is still in flight
+        drain_until = time.monotonic() + 0.3
+        while time.monotonic() < drain_until:
+            executor.spin_until_future_complete(never, timeout_sec=0.05)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop, then summarise
+        interrupted = True
+        fault = "interrupted"
+    except GraphError as error:
+        fault = f"{error.node} died" if error.node else "start-up failed"
+        fault_detail = str(error)
     finally:
         _ignore_signals()  # the nodes get their signals from graph.stop(), not from the terminal
         try:
@@ -169,8 +197,17 @@ def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: st
         summary["messages"] = loss_accounting(reports)
     reports["domain_id"] = domain
     reports["total_wall_time_s"] = time.monotonic() - t_begin
-    return RunResult(summary, reports, domain, work, monitor if keep_monitor else None,
-                     interrupted, trajectory)
+    if fault is None and summary.get("diverged"):
+        fault = "diverged"
+    if fault is None and any(w.startswith("the recorder") for w in warnings):
+        fault = "recorder died"
+    if fault is None and summary.get("final_state") is None:
+        fault = "no plant states received"
+    if not keep_logs and work_dir is None:
+        shutil.rmtree(work, ignore_errors=True)
+    return RunResult(summary, reports, domain, work if work.exists() else None,
+                     monitor if keep_monitor else None, interrupted, trajectory, fault,
+                     fault_detail, warnings)
 
 
 #: Which node report counts the messages each recorded topic carried (published = sent once

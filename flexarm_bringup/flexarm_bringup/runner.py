@@ -43,7 +43,14 @@ NODE_EXECUTABLES = {
 
 
 class GraphError(RuntimeError):
-    """The graph could not be started or did not behave (the message says which node and why)."""
+    """The graph could not be started or did not behave (the message says which node and why).
+
+    ``node`` names the process that exited, when that was the cause.
+    """
+
+    def __init__(self, message: str, node: str | None = None):
+        super().__init__(message)
+        self.node = node
 
 
 # -- environment
@@ -280,13 +287,21 @@ class Graph:
         argv = [*node_command(name), *self._ros_args()]
         self.processes[name] = _spawn(name, argv, self.env, self.work_dir)
 
-    def check_alive(self) -> None:
+    def check_alive(self, optional: tuple[str, ...] = ()) -> list[str]:
+        """Raise :class:`GraphError` if a process exited; those in ``optional`` are returned."""
+        dead = []
         for name, proc in self.processes.items():
             if not proc.alive():
-                raise GraphError(f"{name} exited with {proc.popen.returncode}:\n{proc.tail()}")
+                if name in optional:
+                    dead.append(name)
+                    continue
+                raise GraphError(f"{name} exited with {proc.popen.returncode}:\n{proc.tail()}",
+                                 node=name)
+        return dead
 
     def recorder_ready(self, topics: tuple[str, ...]) -> bool:
-        if "recorder" not in self.processes:
+        """The recorder subscribes ``topics`` (true without a recorder, or once it has died)."""
+        if "recorder" not in self.processes or not self.processes["recorder"].alive():
             return True
         try:
             ready = json.loads(self.ready_file.read_text())

@@ -35,8 +35,7 @@ def _cli(args, env, timeout=60.0):
 
 def _run_json(child) -> dict:
     out = child.output()
-    start = out.index("{\n")
-    return json.loads(out[start:out.rindex("}") + 1])
+    return json.JSONDecoder().raw_decode(out, out.index("{\n"))[0]
 
 
 # -- unit ----------------------------------------------------------------------------------------
@@ -212,6 +211,16 @@ def test_param_cli_refuses_invalid_sample_periods_and_the_run_goes_on(
     refused = _cli(["param", "set", "/observer", "sample_period", "0", "--timeout", "30"],
                    ros_env)
     assert refused.returncode == 1 and "positive" in refused.stderr, refused.stderr
+    # errors name the parameter, the expected type and the allowed range
+    refused = _cli(["param", "set", "observer", "sample_period", "abc", "--timeout", "30"],
+                   ros_env)
+    assert refused.returncode == 1
+    assert "sample_period: expected double in [0, 0.1]" in refused.stderr, refused.stderr
+    assert "'abc' (string)" in refused.stderr
+    refused = _cli(["param", "set", "observer", "no_such_param", "3", "--timeout", "30"],
+                   ros_env)
+    assert refused.returncode == 1
+    assert "no parameter 'no_such_param'" in refused.stderr and "sample_period" in refused.stderr
     described = _cli(["param", "describe", "observer", "sample_period", "--json",
                       "--timeout", "30"], ros_env)
     assert described.returncode == 0, described.stderr
@@ -391,3 +400,109 @@ def test_switching_back_in_time_recovers(spawn, ros_env, rclpy_context, tmp_path
     run = _run_json(child)
     assert not run["diverged"] and run["converged"], (switched_at, back_at, run)
     assert run["nodes"]["observer"]["sample_period_changes"] == 2
+
+
+# -- honest exits ----------------------------------------------------------------------------------
+def _children(pid: int) -> dict[str, int]:
+    """The direct child processes of ``pid``: executable name -> pid."""
+    found = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as handle:
+                fields = handle.read().rsplit(")", 1)[1].split()
+            with open(f"/proc/{entry}/cmdline", "rb") as handle:
+                argv = handle.read().split(b"\0")
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            for name in ("plant", "observer", "recorder"):
+                if any(os.path.basename(a.decode(errors="replace")) == name
+                       or a.decode(errors="replace").endswith(f".{name}_node")
+                       or a.decode(errors="replace").endswith(f"bringup.{name}")
+                       for a in argv if a):
+                    found[name] = int(entry)
+    return found
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_a_clean_run_exits_0_and_leaves_no_temp_dir(spawn, ros_env, tmp_path):
+    env = {**ros_env, "TMPDIR": str(tmp_path)}
+    child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", "0.004", "--mode", "lockstep",
+                   "--duration", "1", "--json"], env=env, name="run")
+    assert child.wait(timeout=200) == 0, child.output()
+    run = _run_json(child)
+    assert run["fault"] is None and run["work_dir"] is None and run["warnings"] == []
+    assert not list(tmp_path.glob("flexarm-run-*"))
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_a_diverged_run_exits_3_with_its_summary(spawn, ros_env, tmp_path):
+    child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", "0.004", "--mode", "lockstep",
+                   "--duration", "5", "--json", "--param", "plant.divergence_fraction=0.01"],
+                  name="run")
+    assert child.wait(timeout=200) == 3, child.output()
+    run = _run_json(child)
+    assert run["fault"] == "diverged" and run["diverged"] and not run["converged"]
+    assert run["final_state"] is not None
+
+
+def _start_and_wait(spawn, ros_env, rclpy_context, tmp_path, *extra):
+    env = {**ros_env, "TMPDIR": str(tmp_path)}
+    child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", "0.001", "--mode", "lockstep",
+                   "--duration", "12", "--json", *extra], env=env, name="run")
+    clock = PlantClock(rclpy_context)
+    try:
+        clock.wait_until(1.0, child)
+    finally:
+        clock.close()
+    return child
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_a_dead_observer_exits_5_with_the_summary(spawn, ros_env, rclpy_context, tmp_path):
+    import signal
+
+    child = _start_and_wait(spawn, ros_env, rclpy_context, tmp_path)
+    os.kill(_children(child.pid)["observer"], signal.SIGKILL)
+    assert child.wait(timeout=120) == 5, child.output()
+    run = _run_json(child)
+    assert run["fault"] == "observer died"
+    assert run["final_state"] is not None and run["samples"] > 0
+    assert "observer died" in child.output()
+    assert not list(tmp_path.glob("flexarm-run-*"))
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_a_dead_recorder_leaves_the_loop_running(spawn, ros_env, rclpy_context, tmp_path):
+    import signal
+
+    child = _start_and_wait(spawn, ros_env, rclpy_context, tmp_path,
+                            "--record", str(tmp_path / "bag"))
+    os.kill(_children(child.pid)["recorder"], signal.SIGKILL)
+    assert child.wait(timeout=240) == 4, child.output()
+    run = _run_json(child)
+    assert run["fault"] == "recorder died"
+    assert any("recorder" in w for w in run["warnings"])
+    # the loop went on to the end of the run
+    assert run["nodes"]["plant"]["plant_time_s"] == pytest.approx(12.0)
+    assert run["samples"] == 12000 and run["converged"]
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_an_interrupted_run_exits_130_with_the_summary(spawn, ros_env, rclpy_context, tmp_path):
+    import signal
+
+    child = _start_and_wait(spawn, ros_env, rclpy_context, tmp_path)
+    os.kill(child.pid, signal.SIGINT)
+    assert child.wait(timeout=120) == 130, child.output()
+    run = _run_json(child)
+    assert run["fault"] == "interrupted" and run["interrupted"]
+    assert run["final_state"] is not None
+    assert not list(tmp_path.glob("flexarm-run-*"))

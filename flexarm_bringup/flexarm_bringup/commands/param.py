@@ -176,30 +176,87 @@ def cmd_get(args) -> int:
     return _run(args, body)
 
 
+TYPE_NAMES = {1: "bool", 2: "integer", 3: "double", 4: "string", 5: "byte_array",
+              6: "bool_array", 7: "integer_array", 8: "double_array", 9: "string_array"}
+
+
+def expectation(descriptor) -> str:
+    """What a parameter takes, in words: its type, range and constraints (from its descriptor)."""
+    text = TYPE_NAMES.get(descriptor.type, str(descriptor.type))
+    ranges = list(descriptor.floating_point_range) or list(descriptor.integer_range)
+    if ranges:
+        text += f" in [{ranges[0].from_value:g}, {ranges[0].to_value:g}]"
+    if descriptor.additional_constraints:
+        text += f" ({descriptor.additional_constraints})"
+    if descriptor.read_only:
+        text += ", read-only"
+    return text
+
+
+def _value_type(value: Any) -> str:
+    return {bool: "bool", int: "integer", float: "double", str: "string"}.get(
+        type(value), "list" if isinstance(value, list) else type(value).__name__)
+
+
+def check_value(name: str, value: Any, descriptor) -> str | None:
+    """Why ``value`` does not fit parameter ``name`` (named, with what it expects), or None."""
+    from rcl_interfaces.msg import ParameterType
+
+    expected = expectation(descriptor)
+    if descriptor.read_only:
+        return f"{name}: read-only ({expected})"
+    scalar = {ParameterType.PARAMETER_BOOL: bool, ParameterType.PARAMETER_INTEGER: int,
+              ParameterType.PARAMETER_DOUBLE: float, ParameterType.PARAMETER_STRING: str}
+    kind = scalar.get(descriptor.type)
+    if kind is not None and (type(value) is not kind):
+        return f"{name}: expected {expected}, got {value!r} ({_value_type(value)})"
+    ranges = list(descriptor.floating_point_range) or list(descriptor.integer_range)
+    if ranges and isinstance(value, int | float) and not isinstance(value, bool):
+        low, high = ranges[0].from_value, ranges[0].to_value
+        if not (low <= value <= high):
+            return f"{name}: {value!r} is out of range; expected {expected}"
+    return None
+
+
 def cmd_set(args) -> int:
     def body(session: _Session) -> int:
+        from rcl_interfaces.msg import ParameterType
         from rclpy.parameter import Parameter
 
         value = parse_value(args.value)
         descriptor = session.describe(args.name)
-        if descriptor is not None and descriptor.type:
-            value = _coerce(value, descriptor.type)
-        try:
-            parameter = Parameter(args.name, value=value)
-        except TypeError as error:
-            print(f"flexarm param: cannot send {args.value!r}: {error}", file=sys.stderr)
+        if descriptor is None or descriptor.type == ParameterType.PARAMETER_NOT_SET:
+            names = sorted(session.call(session.client.list_parameters()).result.names)
+            print(f"flexarm param: {session.remote} has no parameter {args.name!r}; known: "
+                  f"{', '.join(names)}", file=sys.stderr)
+            return EXIT_REFUSED
+        value = _coerce(value, descriptor.type)
+        reason = check_value(args.name, value, descriptor)
+        if reason is None:
+            try:
+                parameter = Parameter(args.name, value=value)
+            except TypeError as error:
+                reason = f"{args.name}: cannot send {args.value!r}: {error}"
+        if reason is not None:
+            if args.json:
+                print_json({"node": session.remote, "name": args.name, "value": args.value,
+                            "successful": False, "reason": reason})
+            print(f"flexarm param: {reason}", file=sys.stderr)
             return EXIT_REFUSED
         response = session.call(session.client.set_parameters([parameter]))
         result = response.results[0]
+        reason = result.reason
+        if not result.successful and not reason.startswith(args.name):
+            reason = f"{args.name} ({expectation(descriptor)}): {reason}"
         if args.json:
             finite = not (isinstance(value, float) and not math.isfinite(value))
             print_json({"node": session.remote, "name": args.name,
                         "value": value if finite else str(value),
-                        "successful": bool(result.successful), "reason": result.reason})
+                        "successful": bool(result.successful), "reason": reason})
         elif result.successful:
             print(f"Set parameter successful: {session.remote} {args.name} = {_format(value)}")
         else:
-            print(f"Setting parameter failed: {result.reason}", file=sys.stderr)
+            print(f"Setting parameter failed: {reason}", file=sys.stderr)
         return 0 if result.successful else EXIT_REFUSED
 
     return _run(args, body)
@@ -228,14 +285,7 @@ def cmd_describe(args) -> int:
             print(f"flexarm param: {session.remote} has no parameter {args.name!r}",
                   file=sys.stderr)
             return EXIT_REFUSED
-        types = {ParameterType.PARAMETER_BOOL: "bool", ParameterType.PARAMETER_INTEGER: "integer",
-                 ParameterType.PARAMETER_DOUBLE: "double", ParameterType.PARAMETER_STRING: "string",
-                 ParameterType.PARAMETER_BYTE_ARRAY: "byte_array",
-                 ParameterType.PARAMETER_BOOL_ARRAY: "bool_array",
-                 ParameterType.PARAMETER_INTEGER_ARRAY: "integer_array",
-                 ParameterType.PARAMETER_DOUBLE_ARRAY: "double_array",
-                 ParameterType.PARAMETER_STRING_ARRAY: "string_array"}
-        info = {"node": session.remote, "name": d.name, "type": types.get(d.type, d.type),
+        info = {"node": session.remote, "name": d.name, "type": TYPE_NAMES.get(d.type, d.type),
                 "description": d.description, "read_only": bool(d.read_only),
                 "additional_constraints": d.additional_constraints}
         if d.floating_point_range:

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import math
 import sys
-from pathlib import Path
 
 import yaml
 
@@ -12,14 +10,48 @@ from ..output import print_json, print_mapping
 
 DEFAULT_DURATION = 10.0
 
+#: Exit codes of ``flexarm run`` (also in its --help).
+EXIT_OK, EXIT_USAGE, EXIT_DIVERGED, EXIT_FAULT, EXIT_NODE_DIED = 0, 2, 3, 4, 5
+EXIT_INTERRUPTED = 130
+EXIT_CODES_HELP = """exit codes:
+  0    the run ended at --duration; the summary says whether it converged
+  2    a bad option or --param (nothing was started)
+  3    the arm diverged (the plant stopped it)
+  4    faulted: the start-up failed or timed out, the wall-clock --timeout was hit, no plant
+       state was received, or the recorder died (the loop went on without it)
+  5    a node died (plant or observer)
+  130  interrupted (Ctrl-C or SIGTERM); the nodes were stopped
+The summary is printed in every case; with --json its "fault" field names what went wrong
+(null, "diverged", "plant died", "observer died", "recorder died", "interrupted",
+"start-up failed", "wall-clock timeout", "no plant states received")."""
+
+
+def exit_code(fault: str | None) -> int:
+    """The exit code for a run's fault (:data:`EXIT_CODES_HELP`)."""
+    if fault is None:
+        return EXIT_OK
+    if fault == "interrupted":
+        return EXIT_INTERRUPTED
+    if fault == "diverged":
+        return EXIT_DIVERGED
+    if fault in ("plant died", "observer died"):
+        return EXIT_NODE_DIED
+    return EXIT_FAULT
+
 
 def register(subparsers) -> None:
+    import argparse
+
     p = subparsers.add_parser(
         "run", help="run the node graph (plant + observer processes over DDS) and summarise it",
         description="Start the plant and the observer as separate processes, wait until they have "
                     "discovered each other, run --duration seconds of plant time (simulated in "
                     "lockstep, wall-clock in realtime), stop them (SIGINT, then SIGTERM) and print "
-                    "the summary of 'flexarm simulate' computed from what was received.")
+                    "the summary of 'flexarm simulate' computed from what was received "
+                    "('converged': the tip angles stay inside the 0.1 deg band from the settling "
+                    "time to the end of the run). Every option and --param is checked against "
+                    "the nodes' parameters before anything starts.",
+        epilog=EXIT_CODES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--case", required=True, help="case name (fig6 .. fig12) or a YAML path")
     p.add_argument("--dt", type=float, default=None,
                    help="observer sample period (s); default: the case's sample_period")
@@ -43,9 +75,14 @@ def register(subparsers) -> None:
                         "the observer models it (loop_variant delay_compensated); default "
                         "0.012")
     p.add_argument("--plot", metavar="PNG",
-                   help="plot the received joint and tip angles (paper style)")
+                   help="plot the received joint and tip angles (paper style); an existing file "
+                        "is refused unless --force")
+    p.add_argument("--force", action="store_true", help="replace an existing --plot file")
     p.add_argument("--work-dir", metavar="DIR",
-                   help="where the node logs go (default: a new temp dir)")
+                   help="where the node logs go (kept; default: a temp dir, removed at the end "
+                        "unless --keep-logs)")
+    p.add_argument("--keep-logs", action="store_true",
+                   help="keep the temp dir of the node logs (its path is printed)")
     p.add_argument("--timeout", type=float, default=None, help="wall-clock limit of the run (s)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_run)
@@ -94,20 +131,15 @@ class Progress:
             self.stream.flush()
 
 
-def cmd_run(args) -> int:
-    from ..graph import GraphConfig, GraphError, run_graph
+def build_config(args):
+    """The run's :class:`~..graph.GraphConfig` from checked options (no process started)."""
+    from ..graph import GraphConfig
+    from ..run_options import check_options, check_overrides
 
-    if args.dt is not None and not (args.dt > 0 and math.isfinite(args.dt)):
-        raise ValueError(f"--dt must be positive, got {args.dt}")
-    if not (args.duration > 0 and math.isfinite(args.duration)):
-        raise ValueError(f"--duration must be positive, got {args.duration}")
-    if args.record and Path(args.record).exists():
-        raise ValueError(f"--record {args.record}: exists already; give a new directory")
+    check_options(args)
     plant, observer = _parse_params(args.param)
     recorder_priority = 0
     if args.priority:
-        if not 0 < args.priority < 100:
-            raise ValueError(f"--priority must be in 1..99, got {args.priority}")
         if args.mode == "lockstep":
             # lockstep does not depend on timing, and two FIFO processes that ping-pong
             # without sleeping would starve everything else on a 2-core machine
@@ -122,9 +154,17 @@ def cmd_run(args) -> int:
                          observer_parameters=observer, record=args.record,
                          record_storage=args.storage, recorder_priority=recorder_priority)
     if args.actuation_delay is not None:
-        if not (0.0 <= args.actuation_delay <= 1.0):
-            raise ValueError(f"--actuation-delay must be in 0..1 s, got {args.actuation_delay}")
         config.actuation_delay = args.actuation_delay
+    checked = check_overrides(config.node_overrides(), args.case)
+    config.plant_parameters = {k: checked["plant"][k] for k in plant}
+    config.observer_parameters = {k: checked["observer"][k] for k in observer}
+    return config
+
+
+def cmd_run(args) -> int:
+    from ..graph import GraphError, run_graph
+
+    config = build_config(args)
 
     def on_domain(domain: int, picked: bool) -> None:
         if picked:
@@ -137,33 +177,37 @@ def cmd_run(args) -> int:
     progress = Progress() if show else None
     try:
         result = run_graph(config, domain_id=args.domain_id, work_dir=args.work_dir,
-                           wall_timeout=args.timeout, progress=progress, on_domain=on_domain)
-    except GraphError as error:
-        if progress:
-            progress.close()
+                           wall_timeout=args.timeout, progress=progress, on_domain=on_domain,
+                           keep_logs=bool(args.keep_logs or args.work_dir))
+    except GraphError as error:  # before any process started (e.g. no free domain)
         print(f"flexarm run: error: {error}", file=sys.stderr)
-        return 1
+        return EXIT_FAULT
     finally:
         if progress:
             progress.close()
     summary = dict(result.summary)
     if args.plot and result.trajectory is not None and len(result.trajectory.t):
         result.trajectory.plot(args.plot)
-    extra = {"mode": args.mode, "domain_id": result.domain_id, "work_dir": str(result.work_dir),
-             "interrupted": result.interrupted,
-             "bag": args.record, "plot": args.plot,
+    work_dir = str(result.work_dir) if result.work_dir is not None else None
+    extra = {"mode": args.mode, "domain_id": result.domain_id, "work_dir": work_dir,
+             "interrupted": result.interrupted, "fault": result.fault,
+             "warnings": result.warnings, "bag": args.record, "plot": args.plot,
              "nodes": {k: v for k, v in result.reports.items() if isinstance(v, dict)}}
     if args.json:
         print_json({**summary, **extra})
     else:
         print_mapping(summary, title=f"flexarm run: {args.case}, {args.mode}")
-        print(f"  logs  {result.work_dir}")
+        print(f"  fault  {result.fault or '-'}")
+        if work_dir:
+            print(f"  logs  {work_dir}")
         if args.record:
             print(f"  bag   {args.record}")
         if args.plot:
             print(f"  plot  {args.plot}")
-    if result.interrupted:
+    for warning in result.warnings:
+        print(f"flexarm run: warning: {warning}", file=sys.stderr)
+    if result.fault_detail:
+        print(f"flexarm run: {result.fault}: {result.fault_detail}", file=sys.stderr)
+    elif result.fault == "interrupted":
         print("flexarm run: interrupted; the nodes were stopped", file=sys.stderr)
-        return 130
-    ok = result.reports.get("plant") is not None and summary.get("final_state") is not None
-    return 0 if ok else 1
+    return exit_code(result.fault)
