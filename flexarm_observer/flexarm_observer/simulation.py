@@ -103,20 +103,12 @@ class SimulationResult(Trajectory):
         out.mkdir(parents=True, exist_ok=True)
         paths = {k: out / f"{self.stem}.{k}" for k in ("csv", "npz", "png", "json")}
         self.write_csv(paths["csv"])
-        np.savez_compressed(
-            paths["npz"],
-            t=self.t,
-            theta=self.theta,
-            phi=self.phi,
-            theta_dot=self.theta_dot,
-            phi_dot=self.phi_dot,
-            theta_tip=self.theta_tip,
-            phi_tip=self.phi_tip,
-            tip=self.tip,
-            mode=self.mode,
-            u=self.u,
-            target=self.target,
-        )
+        arrays = {name: getattr(self, name) for name in (
+            "t", "theta", "phi", "theta_dot", "phi_dot", "theta_tip", "phi_tip", "tip", "mode",
+            "u")}
+        if self.target is not None:
+            arrays["target"] = self.target
+        np.savez_compressed(paths["npz"], **arrays)
         with open(paths["json"], "w", encoding="utf-8") as handle:
             json.dump(self.summary_dict(), handle, indent=2)
         self.plot(paths["png"])

@@ -145,7 +145,9 @@ class LoopTiming:
         stamp = np.asarray(stamp_ns, dtype=np.int64)
         meas = np.asarray(measurement_stamp_ns, dtype=np.int64)
         dt = np.asarray(sample_period, dtype=float)
-        latency_t = latency = latency_dt = np.zeros(0)
+        latency_t: np.ndarray = np.zeros(0)
+        latency: np.ndarray = np.zeros(0)
+        latency_dt: np.ndarray = np.zeros(0)
         if applied_sequence is not None and applied_received_ns is not None and seq.size:
             s_seq = np.asarray(applied_sequence, dtype=np.int64)
             s_recv = np.asarray(applied_received_ns, dtype=np.int64)
@@ -319,7 +321,7 @@ class Trajectory:
                        f"{tip[i, 2]:.12g}", "fine" if self.mode[i] == MODE_FINE else "coarse",
                        f"{self.u[i, 0]:.12g}", f"{self.u[i, 1]:.12g}"]
                 if self.status is not None:
-                    row.append(int(self.status[i]))
+                    row.append(str(int(self.status[i])))
                 writer.writerow(row)
         return path
 
