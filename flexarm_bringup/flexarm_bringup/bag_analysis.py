@@ -156,6 +156,9 @@ def analyze(path: str | os.PathLike[str], case: str | None = None,
     """Summary + timing + Δt changes + counts of a bag (the JSON of ``flexarm analyze``)."""
     series = series if series is not None else read_bag(path)
     result = summarize(series, case)
+    if series.recovered:
+        result.setdefault("warnings", []).append(f"recovered an unfinished recording: "
+                                                 f"{series.recovered}")
     result["messages"] = dict(series.messages)
     result["sequences"] = series.sequences
     result["bag"] = {

@@ -91,6 +91,7 @@ class BagSeries:
     case_hints: list[str] = field(default_factory=list)
     t0_ns: int = 0
     divergence_ns: int | None = None  # stamp of the first DIVERGED plant state
+    recovered: str | None = None  # how a bag without metadata.yaml was read, if it was
 
     def t(self, stamps_ns: np.ndarray) -> np.ndarray:
         """Seconds since the plant's time origin."""
@@ -158,29 +159,97 @@ class _Columns:
         return out
 
 
+class _Collector:
+    """The columns a bag's messages fill, one message at a time."""
+
+    def __init__(self):
+        self.plant = _Columns("sequence", "stamp_ns", "recv_ns", "theta", "phi", "theta_dot",
+                              "phi_dot", "theta_tip", "phi_tip", "tip", "status",
+                              "command_sequence", "command_stamp_ns", "command_received_ns")
+        self.commands = _Columns("sequence", "stamp_ns", "recv_ns", "measurement_sequence",
+                                 "measurement_stamp_ns", "theta_acceleration",
+                                 "phi_acceleration", "mode", "sample_period", "missed")
+        self.observer = _Columns("sequence", "stamp_ns", "recv_ns", "mode", "sample_period",
+                                 "missed", "late")
+        self.tips = _Columns("sequence", "stamp_ns", "recv_ns")
+        self.parameter_changes: list[dict[str, Any]] = []
+        self.case_hints: list[str] = []
+        self.sequences: dict[str, list[int]] = {}
+
+    def add(self, msgtype: str, topic: str, recv_ns: int, msg) -> None:
+        if msgtype in (TIP_TYPE, COMMAND_TYPE, PLANT_TYPE, OBSERVER_TYPE):
+            self.sequences.setdefault(topic, []).append(int(msg.sequence))
+        if msgtype == PLANT_TYPE:
+            p = msg.tip_position
+            self.plant.add(sequence=int(msg.sequence), stamp_ns=_ns(msg.header.stamp),
+                           recv_ns=recv_ns, theta=msg.theta, phi=msg.phi,
+                           theta_dot=msg.theta_dot, phi_dot=msg.phi_dot,
+                           theta_tip=msg.theta_tip, phi_tip=msg.phi_tip, tip=(p.x, p.y, p.z),
+                           status=int(msg.status), command_sequence=int(msg.command_sequence),
+                           command_stamp_ns=_ns(msg.command_stamp),
+                           command_received_ns=_ns(msg.command_received))
+        elif msgtype == COMMAND_TYPE:
+            self.commands.add(sequence=int(msg.sequence), stamp_ns=_ns(msg.header.stamp),
+                              recv_ns=recv_ns, measurement_sequence=int(msg.measurement_sequence),
+                              measurement_stamp_ns=_ns(msg.measurement_stamp),
+                              theta_acceleration=msg.theta_acceleration,
+                              phi_acceleration=msg.phi_acceleration, mode=int(msg.mode),
+                              sample_period=msg.sample_period, missed=int(msg.missed_samples))
+        elif msgtype == OBSERVER_TYPE:
+            self.observer.add(sequence=int(msg.sequence), stamp_ns=_ns(msg.header.stamp),
+                              recv_ns=recv_ns, mode=int(msg.mode),
+                              sample_period=msg.sample_period, missed=int(msg.missed_samples),
+                              late=int(msg.late_samples))
+        elif msgtype == TIP_TYPE:
+            self.tips.add(sequence=int(msg.sequence), stamp_ns=_ns(msg.header.stamp),
+                          recv_ns=recv_ns)
+        elif msgtype == PARAMETER_EVENT_TYPE:
+            self.parameter_changes.extend(_parameter_changes(msg, recv_ns, self.case_hints))
+        elif msgtype == LOG_TYPE:
+            hint = _case_from_log(msg)
+            if hint:
+                self.case_hints.append(hint)
+
+    def series(self, bag: Path, **info: Any) -> BagSeries:
+        try:
+            series = BagSeries(
+                path=bag, plant=self.plant.arrays(), commands=self.commands.arrays(),
+                observer=self.observer.arrays(), tips=self.tips.arrays(),
+                parameter_changes=self.parameter_changes, case_hints=self.case_hints, **info)
+            series.sequences = {t: _sequence_stats(v) for t, v in self.sequences.items()}
+            _order_series(series)
+        except Exception as error:  # noqa: BLE001 - values no run produces (corrupted data)
+            raise BagError(f"{bag}: implausible values in the bag (corrupted?): "
+                           f"{_one_line(error)}") from None
+        return series
+
+
+def _unfinished_mcap(path: Path) -> Path | None:
+    """The one ``.mcap`` of a bag directory without ``metadata.yaml`` (a recording not closed)."""
+    if not path.is_dir() or (path / "metadata.yaml").is_file():
+        return None
+    files = sorted(p for p in path.iterdir() if p.suffix == ".mcap")
+    return files[0] if len(files) == 1 else None
+
+
 def read_bag(path: str | os.PathLike[str]) -> BagSeries:
-    """Open and decode a bag; see the module docstring. Raises :class:`BagError`."""
+    """Open and decode a bag; see the module docstring. Raises :class:`BagError`.
+
+    A bag directory without ``metadata.yaml`` whose storage is one MCAP file (what a killed
+    recorder leaves) is recovered: :func:`recover_mcap` reads its messages up to the last
+    complete record, and :attr:`BagSeries.recovered` says so.
+    """
     from rosbags.highlevel import AnyReader
 
+    unfinished = _unfinished_mcap(Path(path))
+    if unfinished is not None:
+        return recover_mcap(unfinished)
     bag = _resolve_path(path)
     try:
         typestore = make_typestore()
     except Exception as error:  # noqa: BLE001
         raise BagError(f"cannot load the message definitions: {_one_line(error)}") from None
-
-    plant = _Columns("sequence", "stamp_ns", "recv_ns", "theta", "phi", "theta_dot", "phi_dot",
-                     "theta_tip", "phi_tip", "tip", "status", "command_sequence",
-                     "command_stamp_ns", "command_received_ns")
-    commands = _Columns("sequence", "stamp_ns", "recv_ns", "measurement_sequence",
-                        "measurement_stamp_ns", "theta_acceleration", "phi_acceleration", "mode",
-                        "sample_period", "missed")
-    observer = _Columns("sequence", "stamp_ns", "recv_ns", "mode", "sample_period", "missed",
-                        "late")
-    tips = _Columns("sequence", "stamp_ns", "recv_ns")
-    parameter_changes: list[dict[str, Any]] = []
-    case_hints: list[str] = []
-    sequences: dict[str, list[int]] = {}
-
+    collector = _Collector()
     try:
         reader = AnyReader([bag], default_typestore=typestore)
         reader.open()
@@ -192,50 +261,15 @@ def read_bag(path: str | os.PathLike[str]) -> BagSeries:
         counts: dict[str, int] = {}
         for connection in reader.connections:
             counts[connection.topic] = counts.get(connection.topic, 0) + int(connection.msgcount)
-        chosen = _choose_topics(topic_types, counts)
-        wanted = set(chosen.values())
+        wanted = set(_choose_topics(topic_types, counts).values())
         connections = [c for c in reader.connections if c.topic in wanted]
         storage = _storage_name(bag, reader)
         custom = _custom_data(reader)
         duration_ns = int(reader.duration) if reader.message_count else 0
         start_ns = int(reader.start_time) if reader.message_count else 0
-        decoded = 0
         for connection, recv_ns, raw in reader.messages(connections=connections):
-            msg = reader.deserialize(raw, connection.msgtype)
-            decoded += 1
-            msgtype = connection.msgtype
-            if msgtype in (TIP_TYPE, COMMAND_TYPE, PLANT_TYPE, OBSERVER_TYPE):
-                sequences.setdefault(connection.topic, []).append(int(msg.sequence))
-            if msgtype == PLANT_TYPE:
-                p = msg.tip_position
-                plant.add(sequence=int(msg.sequence), stamp_ns=_ns(msg.header.stamp),
-                          recv_ns=recv_ns, theta=msg.theta, phi=msg.phi,
-                          theta_dot=msg.theta_dot, phi_dot=msg.phi_dot,
-                          theta_tip=msg.theta_tip, phi_tip=msg.phi_tip, tip=(p.x, p.y, p.z),
-                          status=int(msg.status), command_sequence=int(msg.command_sequence),
-                          command_stamp_ns=_ns(msg.command_stamp),
-                          command_received_ns=_ns(msg.command_received))
-            elif msgtype == COMMAND_TYPE:
-                commands.add(sequence=int(msg.sequence), stamp_ns=_ns(msg.header.stamp),
-                             recv_ns=recv_ns, measurement_sequence=int(msg.measurement_sequence),
-                             measurement_stamp_ns=_ns(msg.measurement_stamp),
-                             theta_acceleration=msg.theta_acceleration,
-                             phi_acceleration=msg.phi_acceleration, mode=int(msg.mode),
-                             sample_period=msg.sample_period, missed=int(msg.missed_samples))
-            elif msgtype == OBSERVER_TYPE:
-                observer.add(sequence=int(msg.sequence), stamp_ns=_ns(msg.header.stamp),
-                             recv_ns=recv_ns, mode=int(msg.mode),
-                             sample_period=msg.sample_period, missed=int(msg.missed_samples),
-                             late=int(msg.late_samples))
-            elif msgtype == TIP_TYPE:
-                tips.add(sequence=int(msg.sequence), stamp_ns=_ns(msg.header.stamp),
-                         recv_ns=recv_ns)
-            elif msgtype == PARAMETER_EVENT_TYPE:
-                parameter_changes.extend(_parameter_changes(msg, recv_ns, case_hints))
-            elif msgtype == LOG_TYPE:
-                hint = _case_from_log(msg)
-                if hint:
-                    case_hints.append(hint)
+            collector.add(connection.msgtype, connection.topic, recv_ns,
+                          reader.deserialize(raw, connection.msgtype))
     except BagError:
         raise
     except Exception as error:  # noqa: BLE001 - truncated chunks, bad CDR, ...
@@ -246,19 +280,56 @@ def read_bag(path: str | os.PathLike[str]) -> BagSeries:
             reader.close()
         except Exception:  # noqa: BLE001
             pass
+    return collector.series(bag, storage=storage, duration_ns=duration_ns, start_ns=start_ns,
+                            messages=dict(sorted(counts.items())), topic_types=topic_types,
+                            custom_data=custom)
+
+
+def recover_mcap(path: Path) -> BagSeries:
+    """The messages of an MCAP file that was never closed, up to its last complete record.
+
+    The file is read as a stream (no summary, no index needed); a record cut short by the
+    end of the file ends the reading. Message types come from the file's schemas and are
+    decoded with the bag's typestore (:func:`~.bag_types.make_typestore`).
+    """
+    from mcap.reader import NonSeekingReader
 
     try:
-        series = BagSeries(
-            path=bag, storage=storage, duration_ns=duration_ns, start_ns=start_ns,
-            messages=dict(sorted(counts.items())), topic_types=topic_types, custom_data=custom,
-            plant=plant.arrays(), commands=commands.arrays(), observer=observer.arrays(),
-            tips=tips.arrays(), parameter_changes=parameter_changes, case_hints=case_hints,
-        )
-        series.sequences = {topic: _sequence_stats(v) for topic, v in sequences.items()}
-        _order_series(series)
-    except Exception as error:  # noqa: BLE001 - values no run produces (corrupted data)
-        raise BagError(f"{bag}: implausible values in the bag (corrupted?): "
+        typestore = make_typestore()
+    except Exception as error:  # noqa: BLE001
+        raise BagError(f"cannot load the message definitions: {_one_line(error)}") from None
+    raw: list[tuple[str, str, int, bytes]] = []
+    stopped = None
+    with open(path, "rb") as stream:
+        try:
+            for schema, channel, message in NonSeekingReader(stream).iter_messages():
+                msgtype = schema.name if schema is not None else ""
+                raw.append((channel.topic, msgtype, int(message.log_time), message.data))
+        except Exception as error:  # noqa: BLE001 - the cut-off end of an unfinished file
+            stopped = _one_line(error)
+    if not raw:
+        raise BagError(f"{path.parent}: no metadata.yaml and no complete message in "
+                       f"{path.name} (recording cut off before its first message?)")
+    topic_types = {topic: msgtype for topic, msgtype, _, _ in raw}
+    counts: dict[str, int] = {}
+    for topic, _, _, _ in raw:
+        counts[topic] = counts.get(topic, 0) + 1
+    wanted = set(_choose_topics(topic_types, counts).values())
+    collector = _Collector()
+    try:
+        for topic, msgtype, recv_ns, data in raw:
+            if topic in wanted:
+                collector.add(msgtype, topic, recv_ns, typestore.deserialize_cdr(data, msgtype))
+    except Exception as error:  # noqa: BLE001 - bad CDR
+        raise BagError(f"{path}: cannot decode the recovered messages: "
                        f"{_one_line(error)}") from None
+    times = [recv for _, _, recv, _ in raw]
+    series = collector.series(path.parent, storage="mcap", duration_ns=max(times) - min(times),
+                              start_ns=min(times), messages=dict(sorted(counts.items())),
+                              topic_types=topic_types, custom_data={})
+    series.recovered = (f"no metadata.yaml: read {len(raw)} messages of {path.name} as a "
+                        f"stream" + (f" (it ends in an unfinished record: {stopped})"
+                                     if stopped else ""))
     return series
 
 

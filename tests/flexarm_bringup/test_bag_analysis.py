@@ -400,10 +400,10 @@ def _bad_bags(tmp_path: Path) -> dict[str, Path]:
     good = good_bag(tmp_path)
     good_db = good_bag(tmp_path, "sqlite3")
 
-    killed = tmp_path / "killed"  # what a SIGKILLed recorder leaves: no metadata.yaml
-    shutil.copytree(good, killed)
-    (killed / "metadata.yaml").unlink()
-    bags["no metadata.yaml"] = killed
+    cut = tmp_path / "cut-off"  # a recording killed before its first complete message
+    cut.mkdir()
+    (cut / "cut-off_0.mcap").write_bytes((good / "good-mcap.mcap").read_bytes()[:40])
+    bags["no metadata.yaml, nothing complete"] = cut
 
     malformed = tmp_path / "malformed"
     shutil.copytree(good, malformed)
@@ -452,6 +452,27 @@ def test_bad_bags_give_a_clear_error(tmp_path):
     for bag in bags.values():
         with pytest.raises(BagError):
             analyze(bag)
+
+
+def test_a_killed_recording_is_recovered(tmp_path):
+    """What a SIGKILLed recorder leaves (no metadata.yaml) is read as a stream and gives the
+    good bag's result; a file cut inside its only chunk has nothing complete: a clear error."""
+    import shutil
+
+    good = good_bag(tmp_path)
+    want = analyze(good, case="fig8")
+    killed = tmp_path / "killed"
+    shutil.copytree(good, killed)
+    (killed / "metadata.yaml").unlink()
+    got = analyze(killed, case="fig8")
+    assert any("recovered" in w for w in got["warnings"])
+    for key in ("samples", "switch_time_s", "final_state", "period_p50_s", "latency_p99_s",
+                "missed_samples", "sample_period_changes"):
+        assert got[key] == want[key], key
+    assert got["messages"] == want["messages"]
+    _truncate(killed / "good-mcap.mcap", 0.6)
+    with pytest.raises(BagError, match="no complete message"):
+        analyze(killed, case="fig8")
 
 
 def test_bag_without_flexarm_topics(tmp_path):
