@@ -23,6 +23,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 
 from flexarm_bringup.bag_analysis import BagError, analyze, read_bag
 from flexarm_bringup.bag_types import make_typestore, message_definition
+from flexarm_bringup.cases import load_case
 
 TS = make_typestore()
 T = TS.types
@@ -320,7 +321,7 @@ def write_lockstep_bag(path: Path, result, storage: str = "mcap", prefix: str = 
 def offline_fig8():
     from flexarm_observer.simulation import simulate
 
-    return simulate("fig8", sample_period=0.004, duration=8.0)
+    return simulate(*load_case("fig8"), sample_period=0.004, duration=8.0)
 
 
 @pytest.fixture(scope="module")
@@ -399,10 +400,10 @@ def _bad_bags(tmp_path: Path) -> dict[str, Path]:
     good = good_bag(tmp_path)
     good_db = good_bag(tmp_path, "sqlite3")
 
-    killed = tmp_path / "killed"  # what a SIGKILLed recorder leaves: no metadata.yaml
-    shutil.copytree(good, killed)
-    (killed / "metadata.yaml").unlink()
-    bags["no metadata.yaml"] = killed
+    cut = tmp_path / "cut-off"  # a recording killed before its first complete message
+    cut.mkdir()
+    (cut / "cut-off_0.mcap").write_bytes((good / "good-mcap.mcap").read_bytes()[:40])
+    bags["no metadata.yaml, nothing complete"] = cut
 
     malformed = tmp_path / "malformed"
     shutil.copytree(good, malformed)
@@ -453,6 +454,27 @@ def test_bad_bags_give_a_clear_error(tmp_path):
             analyze(bag)
 
 
+def test_a_killed_recording_is_recovered(tmp_path):
+    """What a SIGKILLed recorder leaves (no metadata.yaml) is read as a stream and gives the
+    good bag's result; a file cut inside its only chunk has nothing complete: a clear error."""
+    import shutil
+
+    good = good_bag(tmp_path)
+    want = analyze(good, case="fig8")
+    killed = tmp_path / "killed"
+    shutil.copytree(good, killed)
+    (killed / "metadata.yaml").unlink()
+    got = analyze(killed, case="fig8")
+    assert any("recovered" in w for w in got["warnings"])
+    for key in ("samples", "switch_time_s", "final_state", "period_p50_s", "latency_p99_s",
+                "missed_samples", "sample_period_changes"):
+        assert got[key] == want[key], key
+    assert got["messages"] == want["messages"]
+    _truncate(killed / "good-mcap.mcap", 0.6)
+    with pytest.raises(BagError, match="no complete message"):
+        analyze(killed, case="fig8")
+
+
 def test_bag_without_flexarm_topics(tmp_path):
     bag = tmp_path / "other"
     with BagWriter(bag) as writer:
@@ -472,10 +494,11 @@ def test_human_output(tmp_path):
 
 
 def test_nan_safe_percentiles():
-    from flexarm_bringup.bag_analysis import loop_timing
+    from flexarm_observer.trajectory import LoopTiming
 
-    timing = loop_timing(np.array([0, 1, 2]), np.array([0, 10**6, 2 * 10**6]),
-                         np.array([0, 10**6, 2 * 10**6]), np.array([0.001] * 3))
+    timing = LoopTiming.from_commands(np.array([0, 1, 2]), np.array([0, 10**6, 2 * 10**6]),
+                                      np.array([0, 10**6, 2 * 10**6]),
+                                      np.array([0.001] * 3)).summary()
     assert timing["period_p50_s"] == pytest.approx(0.001)
     assert timing["latency_p50_s"] is None
     assert math.isclose(timing["period_error_max_s"], 0.0, abs_tol=1e-15)
@@ -507,7 +530,7 @@ def test_lockstep_run_bag_equals_offline(tmp_path, ros_env):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     got = json.loads(proc.stdout)
-    want = simulate("fig8", sample_period=0.004, duration=7.0).summary_dict()
+    want = simulate(*load_case("fig8"), sample_period=0.004, duration=7.0).summary_dict()
     assert want["converged"]
     assert_same_summary(got, want)
     assert got["case"] == "fig8"  # from the bag's metadata (the runner's --meta)
