@@ -244,6 +244,7 @@ def simulate(
         dt_out = None
         used_step = loop.step
     else:
+        assert sample_period is not None  # a sampled run has one (the parameters' at least)
         dt = float(sample_period)
         controller = Controller(design, dt)
         controller.reset(arm_case.initial_theta, arm_case.initial_phi, arm_case.initial_deflection)
@@ -286,6 +287,7 @@ def simulate(
             else:
                 running = plant.advance(dt)
             if not running:
+                assert plant.divergence is not None  # advance stops only on divergence
                 reason = plant.divergence["reason"]
                 last = k + 1
                 break
