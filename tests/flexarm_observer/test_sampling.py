@@ -19,7 +19,7 @@ from flexarm_observer.sampling import (
     check_parameter_changes,
     implausible_tip,
 )
-from flexarm_observer.simulation import load_case
+from flexarm_bringup.cases import load_case
 
 MS = 1_000_000
 TIP = (6.0, 0.5, -1.5)
