@@ -484,7 +484,9 @@ class PlantNode(Node):
             self._drop(msg, "not a measurement of this plant", received)
             return
         self._catch_up(received)  # the held command acts up to the arrival
-        if self._status != PlantState.STATUS_RUNNING:
+        if self._status != PlantState.STATUS_RUNNING:  # it stopped or faulted meanwhile
+            self._counts["stale_commands"] += 1
+            self._drop(msg, "plant not running", received, count=False)
             return
         stepper = self._stepper
         assert stepper is not None
