@@ -413,7 +413,12 @@ def test_lockstep_with_the_controller_equals_the_offline_loop(spawn, rclpy_conte
     from dataclasses import replace
 
     from flexarm_observer.controller import Controller, ControllerDesign
-    from flexarm_observer.simulation import load_case, simulate
+    from flexarm_observer.simulation import simulate
+
+    try:  # the case lookup by name lives in bringup (older trees: in simulation)
+        from flexarm_bringup.cases import load_case
+    except ImportError:
+        from flexarm_observer.simulation import load_case
 
     dt, duration = 0.004, 3.0
     arm_case, params = load_case("fig8")
