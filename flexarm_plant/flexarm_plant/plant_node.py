@@ -66,7 +66,6 @@ import resource
 import secrets
 import sys
 import time
-from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -109,7 +108,12 @@ from .ros_support import (
     time_msg,
     time_ns,
 )
-from .safety import CommandWatchdog, InputLimits, default_watchdog_timeout
+from .safety import (
+    CommandWatchdog,
+    InputLimits,
+    PublishedMeasurements,
+    default_watchdog_timeout,
+)
 from .schema import ParameterError
 from .simulator import APPLIED, LATE, ActuationRecord, DivergenceRule, PlantSimulator
 
@@ -218,7 +222,7 @@ class PlantNode(Node):
         self._divergence: dict | None = None
         self._measurement_seq = 0
         self._state_seq = 0
-        self._measurements: OrderedDict[int, tuple[int, int]] = OrderedDict()
+        self._measurements = PublishedMeasurements(MEASUREMENT_MEMORY)
         self._awaiting: int | None = None  # lockstep: measurement sequence awaiting its command
         self._last_dt = 0.0  # lockstep: sample period of the last valid command
         self._sent_at = 0.0
@@ -425,7 +429,8 @@ class PlantNode(Node):
             self._counts["stale_commands"] += 1
             self._drop(msg, "not the awaited measurement", received, count=False)
             return
-        if time_ns(msg.measurement_stamp) != self._measurements[msg.measurement_sequence][0]:
+        if self._measurements.plant_ns(msg.measurement_sequence,
+                                       time_ns(msg.measurement_stamp)) is None:
             self._drop(msg, "not a measurement of this plant", received)
             return
         self._awaiting = None
@@ -478,9 +483,9 @@ class PlantNode(Node):
         if reason is not None:
             self._drop(msg, reason, received)
             return
-        known = self._measurements.get(msg.measurement_sequence)
         measured_ns = time_ns(msg.measurement_stamp)
-        if known is None or known[0] != measured_ns:
+        sample_ns = self._measurements.plant_ns(msg.measurement_sequence, measured_ns)
+        if sample_ns is None:
             self._drop(msg, "not a measurement of this plant", received)
             return
         self._catch_up(received)  # the held command acts up to the arrival
@@ -494,7 +499,7 @@ class PlantNode(Node):
         latency[self._command_count % len(latency)] = received - measured_ns
         self._command_count += 1
         sim = self._sim
-        sample_time = known[1] * 1e-9
+        sample_time = sample_ns * 1e-9
         arrival = stepper.plant_ns(received) * 1e-9
         due = sim.actuation.due(sample_time, arrival, msg.sequence)
         screened = self._limits.screen((msg.theta_acceleration, msg.phi_acceleration), due,
@@ -697,10 +702,7 @@ class PlantNode(Node):
         msg.sequence = seq
         p = msg.tip_position
         p.x, p.y, p.z = float(tip[0]), float(tip[1]), float(tip[2])
-        memory = self._measurements
-        memory[seq] = (stamp, self._sim.t_ns)
-        if len(memory) > MEASUREMENT_MEMORY:
-            memory.popitem(last=False)
+        self._measurements.add(seq, stamp, self._sim.t_ns)
         self._awaiting = seq if self._mode == "lockstep" else None
         self._measurement_seq += 1
         self._sent_at = time.monotonic()

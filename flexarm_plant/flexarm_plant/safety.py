@@ -5,6 +5,8 @@
 * :class:`InputLimits`: a command is screened before it reaches the simulator: accelerations
   beyond the joint limit are clamped (and counted), a due time outside
   ``[now - max_lateness, now + actuation_delay + due_margin]`` is refused.
+* :class:`PublishedMeasurements`: a command must answer a measurement this plant published
+  (its sequence and stamp), which also tells the plant time of the sample it was computed for.
 * :func:`brake_command`: the safe action, joint accelerations that bring both joint rates to
   zero with a bounded deceleration (the joints are driven by their accelerations, eq 84, so a
   held ``u = -rate / h`` stops a joint within one step ``h`` exactly).
@@ -13,6 +15,7 @@
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 
 
@@ -141,3 +144,39 @@ def brake_command(theta_dot: float, phi_dot: float, deceleration: float,
         return -max(-deceleration, min(deceleration, rate / step))
 
     return (one(float(theta_dot)), one(float(phi_dot)))
+
+
+class PublishedMeasurements:
+    """The measurements a plant published lately: sequence -> (stamp, plant time).
+
+    Parameters
+    ----------
+    capacity : int
+        How many of the newest are remembered (a command answering an older one is refused).
+    """
+
+    def __init__(self, capacity: int = 4096):
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity!r}")
+        self.capacity = int(capacity)
+        self._items: OrderedDict[int, tuple[int, int]] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def add(self, sequence: int, stamp_ns: int, plant_ns: int) -> None:
+        """Measurement ``sequence`` went out with ``stamp_ns`` at plant time ``plant_ns``."""
+        self._items[int(sequence)] = (int(stamp_ns), int(plant_ns))
+        while len(self._items) > self.capacity:
+            self._items.popitem(last=False)
+
+    def clear(self) -> None:
+        self._items.clear()
+
+    def plant_ns(self, sequence: int, stamp_ns: int) -> int | None:
+        """Plant time (ns) of measurement ``sequence`` if it went out with ``stamp_ns``, else
+        None (not published by this plant, forged, or too old)."""
+        known = self._items.get(int(sequence))
+        if known is None or known[0] != int(stamp_ns):
+            return None
+        return known[1]

@@ -15,6 +15,7 @@ from flexarm_plant.dynamics import ArmDynamics
 from flexarm_plant.safety import (
     CommandWatchdog,
     InputLimits,
+    PublishedMeasurements,
     brake_command,
     default_watchdog_timeout,
 )
@@ -155,3 +156,19 @@ def test_a_braked_arm_far_out_of_bounds_stops_at_its_last_state_within():
     sim = _moving_simulator(divergence=wide)
     sim.brake(5.0)
     assert sim.advance(0.3) and sim.at_rest  # within the hard bound: braked to rest
+
+
+def test_only_published_measurements_place_a_command():
+    memory = PublishedMeasurements(capacity=3)
+    for k in range(5):
+        memory.add(k, 1_000_000_000 + k * 1_000_000, k * 1_000_000)
+    assert len(memory) == 3
+    assert memory.plant_ns(4, 1_004_000_000) == 4_000_000
+    assert memory.plant_ns(4, 1_004_000_001) is None  # the right sequence, a forged stamp
+    assert memory.plant_ns(4, 3_004_000_000) is None  # stamped 2 s ahead
+    assert memory.plant_ns(1, 1_001_000_000) is None  # too old: forgotten
+    assert memory.plant_ns(9, 0) is None  # never published
+    memory.clear()
+    assert memory.plant_ns(4, 1_004_000_000) is None
+    with pytest.raises(ValueError):
+        PublishedMeasurements(0)
