@@ -27,7 +27,9 @@ from xml.sax.saxutils import escape
 #: participant ids 0..N-1 at every peer address).
 DEFAULT_MAX_PARTICIPANTS = 32
 LOOPBACK = "127.0.0.1"
-PROFILE_VARIABLES = ("FASTDDS_DEFAULT_PROFILES_FILE", "FASTRTPS_DEFAULT_PROFILES_FILE")
+PROFILE_VARIABLE = "FASTDDS_DEFAULT_PROFILES_FILE"
+#: Fast DDS 2's name of the variable: rmw_fastrtps prefers it (with a deprecation warning) when set.
+LEGACY_PROFILE_VARIABLE = "FASTRTPS_DEFAULT_PROFILES_FILE"
 
 
 def _address(value: str) -> str:
@@ -41,7 +43,8 @@ def _locators(addresses: Iterable[str], indent: str) -> str:
 
 def interface_profile_xml(addresses: Iterable[str], peers: Iterable[str] = (), *,
                           max_participants: int = DEFAULT_MAX_PARTICIPANTS,
-                          profile_name: str = "flexarm_confined") -> str:
+                          profile_name: str = "flexarm_confined",
+                          allowlist: bool = True) -> str:
     """A default participant profile bound to ``addresses`` with unicast discovery to ``peers``.
 
     Parameters
@@ -52,6 +55,11 @@ def interface_profile_xml(addresses: Iterable[str], peers: Iterable[str] = (), *
         addresses are always included, so participants on the same host find each other.
     max_participants : participants per host that discovery reaches (ports probed per peer).
     profile_name : the profile's name (it is the default profile of every participant).
+    allowlist : restrict the transport to ``addresses`` (interface allowlist). Without it the
+        sockets bind 0.0.0.0 but discovery and data still use only the listed addresses; that is
+        what a network namespace needs, where the veth is the only interface anyway: with the
+        allowlist on the veth address, two participants in two namespaces of one host did not
+        discover each other (0 messages), Fast DDS 3.2.3.
     """
     own = [_address(a) for a in addresses]
     if not own:
@@ -59,7 +67,11 @@ def interface_profile_xml(addresses: Iterable[str], peers: Iterable[str] = (), *
     everyone = list(dict.fromkeys(own + [_address(p) for p in peers]))
     if not 1 <= int(max_participants) <= 120:
         raise ValueError(f"max_participants must be in 1..120, got {max_participants}")
-    allow = "\n".join(f"          <address>{escape(a)}</address>" for a in own)
+    allow = ""
+    if allowlist:
+        allow = "\n".join(["        <interfaceWhiteList>",
+                           *(f"          <address>{escape(a)}</address>" for a in own),
+                           "        </interfaceWhiteList>\n"])
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <!-- flexarm: every socket of the participant on {', '.join(own)}; unicast discovery only. -->
 <dds xmlns="http://www.eprosima.com">
@@ -69,10 +81,7 @@ def interface_profile_xml(addresses: Iterable[str], peers: Iterable[str] = (), *
         <transport_id>flexarm_udp</transport_id>
         <type>UDPv4</type>
         <maxInitialPeersRange>{int(max_participants)}</maxInitialPeersRange>
-        <interfaceWhiteList>
-{allow}
-        </interfaceWhiteList>
-      </transport_descriptor>
+{allow}      </transport_descriptor>
     </transport_descriptors>
     <participant profile_name="{escape(profile_name)}" is_default_profile="true">
       <rtps>
@@ -118,12 +127,12 @@ def write_profile(xml: str, path: str | os.PathLike[str]) -> Path:
 def profile_variables(path: str | os.PathLike[str]) -> dict[str, str]:
     """The environment variables that make every Fast DDS participant use the profile at ``path``.
 
-    ``FASTDDS_DEFAULT_PROFILES_FILE`` (Fast DDS 3) and its older name, and
+    ``FASTDDS_DEFAULT_PROFILES_FILE`` and
     ``ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT`` (rmw then adds no transport of its own; the
     profile's discovery reaches only the addresses it lists).
     """
     value = str(Path(path).resolve())
-    variables = {name: value for name in PROFILE_VARIABLES}
+    variables = {PROFILE_VARIABLE: value}
     variables["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SYSTEM_DEFAULT"
     return variables
 
@@ -134,6 +143,7 @@ def profile_environment(path: str | os.PathLike[str],
     out = dict(os.environ if env is None else env)
     out.update(profile_variables(path))
     out.pop("ROS_STATIC_PEERS", None)  # the profile lists the peers
+    out.pop(LEGACY_PROFILE_VARIABLE, None)
     return out
 
 

@@ -1,0 +1,156 @@
+"""Plant side and observer side in two network namespaces: DDS over a veth, loss by nftables.
+
+Skips with its reason without root, ``ip``, ``nft`` or namespaces. Every namespace and table made
+is checked to be gone afterwards, also after a failed set-up.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+
+import pytest
+
+from flexarm_bringup import netns
+from flexarm_bringup.netns import LinkNamespaces, NetnsError, loss_ruleset
+
+REASON = netns.unavailable()
+needs_netns = pytest.mark.skipif(REASON is not None, reason=str(REASON))
+
+COUNT = 5000
+RATE_HZ = 1000.0
+
+PUBLISHER = f"""
+import sys, time, rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from flexarm_interfaces.msg import TipMeasurement
+rclpy.init()
+node = rclpy.create_node("netns_plant_side")
+pub = node.create_publisher(TipMeasurement, "tip_measurement",
+                            QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+deadline = time.monotonic() + 30
+while pub.get_subscription_count() < 1:
+    if time.monotonic() > deadline:
+        print("no subscriber", flush=True)
+        sys.exit(3)
+    time.sleep(0.02)
+time.sleep(0.5)
+msg = TipMeasurement()
+start = time.monotonic()
+for seq in range({COUNT}):
+    pause = start + seq / {RATE_HZ} - time.monotonic()
+    if pause > 0:
+        time.sleep(pause)
+    msg.sequence = seq
+    pub.publish(msg)
+print("published", {COUNT}, flush=True)
+time.sleep(1.0)
+node.destroy_node()
+rclpy.shutdown()
+"""
+
+SUBSCRIBER = """
+import json, sys, time, rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from flexarm_interfaces.msg import TipMeasurement
+rclpy.init()
+node = rclpy.create_node("netns_observer_side")
+seen = set()
+last = [None]
+def on_tip(msg):
+    seen.add(msg.sequence)
+    last[0] = time.monotonic()
+node.create_subscription(TipMeasurement, "tip_measurement", on_tip,
+                         QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT))
+end = time.monotonic() + 60
+while time.monotonic() < end:
+    rclpy.spin_once(node, timeout_sec=0.05)
+    if last[0] is not None and time.monotonic() - last[0] > 2.0:
+        break
+with open(sys.argv[1], "w") as out:
+    json.dump(sorted(seen), out)
+node.destroy_node()
+rclpy.shutdown()
+"""
+
+
+def test_loss_ruleset_text():
+    text = loss_ruleset("fxa1", 7)
+    assert 'oifname "fxa1" meta l4proto udp numgen random mod 100 < 7 counter drop' in text
+    assert "numgen inc mod 100 < 3" in loss_ruleset("fxa1", 3, "periodic")
+    for bad in (-1, 101):
+        with pytest.raises(ValueError):
+            loss_ruleset("fxa1", bad)
+    with pytest.raises(ValueError):
+        loss_ruleset("fxa1", 1, "bursty")
+
+
+def test_addresses_are_checked_before_anything_is_made():
+    with pytest.raises(ValueError):
+        LinkNamespaces(addresses=("10.231.0.1", "10.231.0.300"))
+    with pytest.raises(ValueError):
+        LinkNamespaces(addresses=("10.231.0.1", "10.232.0.2"))  # not one /24
+
+
+@needs_netns
+def test_failed_setup_leaves_nothing(monkeypatch):
+    made = []
+
+    def fail(*args, **kwargs):
+        made.extend(n for n in netns.namespaces() if n.startswith(netns.PREFIX))
+        raise NetnsError("profile refused")
+
+    # the last step of the set-up fails: the namespaces and tables made before must go
+    monkeypatch.setattr(netns, "write_profile", fail)
+    with pytest.raises(NetnsError, match="profile refused"):
+        with LinkNamespaces(loss_percent=5):
+            pass
+    assert len(made) == 2
+    assert netns.leftovers() == []
+
+
+@needs_netns
+@pytest.mark.parametrize("loss_percent", [10])
+def test_dds_across_namespaces_loses_what_nftables_drops(spawn, ros_env, tmp_path,
+                                                         loss_percent):
+    received_file = tmp_path / "received.json"
+    try:
+        with LinkNamespaces(loss_percent=loss_percent, work_dir=tmp_path / "dds") as link:
+            sub = spawn(link.command("b", [sys.executable, "-c", SUBSCRIBER,
+                                           str(received_file)]),
+                        env=link.environment("b", ros_env), python=False, name="sub")
+            pub = spawn(link.command("a", [sys.executable, "-c", PUBLISHER]),
+                        env=link.environment("a", ros_env), python=False, name="pub")
+            try:
+                assert pub.wait(timeout=90) == 0, pub.output()
+                assert sub.wait(timeout=30) == 0, sub.output()
+                counters = link.counters("a")
+            finally:  # no process may outlive its namespace
+                pub.stop()
+                sub.stop()
+        received = json.loads(received_file.read_text())
+    finally:
+        left = netns.leftovers()
+    assert left == [], f"left behind: {left}"
+    assert received and max(received) < COUNT
+    p = loss_percent / 100
+    loss = 1 - len(received) / COUNT
+    # 4 standard deviations of a binomial count over COUNT messages
+    bound = 4 * math.sqrt(p * (1 - p) / COUNT)
+    print(f"\nnetns: asked {loss_percent} % loss; {COUNT - len(received)} of {COUNT} messages "
+          f"lost ({loss:.2%}, bound +-{bound:.2%}); nft in namespace a: {counters}")
+    assert counters["dropped"] > 0
+    assert counters["dropped"] / counters["udp_packets"] == pytest.approx(p, abs=4 * math.sqrt(
+        p * (1 - p) / counters["udp_packets"]))
+    assert loss == pytest.approx(p, abs=bound)
+
+
+@needs_netns
+def test_namespace_pair_without_loss_has_no_table():
+    with LinkNamespaces() as link:
+        assert set(link.names.values()) <= set(netns.namespaces())
+        assert link.counters("a") == {"udp_packets": 0, "dropped": 0}
+        time.sleep(0.1)
+    assert netns.leftovers() == []
