@@ -216,6 +216,7 @@ class GraphConfig:
     #: realtime: the plant applies a command this long after its measurement, and the observer
     #: runs the delay_compensated loop for it (None: the nodes' own parameters)
     actuation_delay: float | None = REALTIME_ACTUATION_DELAY
+    link: Any = None  # a flexarm_bringup.link.LinkConfig: a relay between plant and observer
 
     def node_overrides(self) -> dict[str, dict[str, Any]]:
         """``{'plant': {...}, 'observer': {...}}``: the run's parameters on top of the case file.
@@ -291,6 +292,13 @@ class Graph:
             with open(self.overrides_file, "w", encoding="utf-8") as handle:
                 yaml.safe_dump(self.config.overrides(), handle, sort_keys=False)
         argv = [*node_command(name), *self._ros_args()]
+        if name == "observer" and self.config.link is not None:
+            from .link import link_process_args, observer_remap_args
+
+            priority = int(self.config.observer_parameters.get("realtime_priority", 0))
+            self.processes["link"] = _spawn("link", link_process_args(
+                self.config.link, self.config.mode, priority), self.env, self.work_dir)
+            argv += observer_remap_args()
         self.processes[name] = _spawn(name, argv, self.env, self.work_dir)
 
     def check_alive(self) -> None:
@@ -308,8 +316,8 @@ class Graph:
         return all(t in ready.get("subscribed", []) for t in topics)
 
     def stop(self, grace: float = 5.0) -> None:
-        """Plant first (no more samples), then the observer, the recorder last."""
-        for name in ("plant", "observer", "recorder"):
+        """Plant first (no more samples), then the link and the observer, the recorder last."""
+        for name in ("plant", "link", "observer", "recorder"):
             proc = self.processes.get(name)
             if proc is not None:
                 proc.stop(grace)

@@ -269,8 +269,12 @@ def link_parameters(config: LinkConfig, timing_mode: str = "realtime") -> dict[s
     return values
 
 
-def link_process_args(config: LinkConfig, timing_mode: str = "realtime") -> list[str]:
+def link_process_args(config: LinkConfig, timing_mode: str = "realtime",
+                      priority: int = 0) -> list[str]:
     """Command line of the relay process for ``config`` (executable first).
+
+    ``priority``: SCHED_FIFO priority of the relay's threads (0: the normal scheduler), as the
+    plant's and observer's ``realtime_priority``.
 
     ``python -m`` rather than a look-up of ``link`` on PATH: coreutils has a ``link`` too.
     """
@@ -280,6 +284,8 @@ def link_process_args(config: LinkConfig, timing_mode: str = "realtime") -> list
         if isinstance(value, str):
             text = value
         argv += ["-p", f"{name}:={text}"]
+    if priority:
+        argv += ["-p", f"realtime_priority:={int(priority)}"]
     return argv
 
 
@@ -336,7 +342,7 @@ def _make_node_class():
 
         def __init__(self, **kwargs: Any) -> None:
             from flexarm_interfaces.msg import JointCommand, TipMeasurement
-            from flexarm_plant.ros_support import control_qos, declare
+            from flexarm_plant.ros_support import control_qos, declare, declare_priority
 
             super().__init__("link", **kwargs)
             defaults = LinkConfig()
@@ -356,6 +362,7 @@ def _make_node_class():
                 "fifo": declare(self, "fifo", defaults.fifo, PARAMETER_DESCRIPTIONS["fifo"],
                                 read_only=True),
             }
+            self.realtime_priority = declare_priority(self)  # applied by run_node's spin
             mode = declare(self, "timing_mode", "realtime", PARAMETER_DESCRIPTIONS["timing_mode"],
                            read_only=True)
             if mode not in ("lockstep", "realtime"):

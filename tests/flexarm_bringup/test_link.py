@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import sys
 import time
@@ -167,7 +168,12 @@ def test_parsers_and_runner_arguments():
 
 # -- the relay node, measured from a bag --------------------------------------------------------
 RATE_HZ = 500.0
-COUNT = 3000
+COUNT = 4000
+#: the first messages may cross before the recorder has matched the relay's publishers (up to
+#: 1.3 s seen under load); the measurement starts at the first message recorded behind the link
+#: and must cover at least this many
+MEASURED = 2500
+PRIORITY = 20 if os.geteuid() == 0 else 0
 ASKED = LinkConfig(delay=0.010, jitter=0.002, loss=0.10, seed=20261215)
 
 
@@ -200,10 +206,14 @@ def test_relay_delay_jitter_and_loss_measured_from_a_bag(spawn, rclpy_context, t
     ready = tmp_path / "ready.json"
     topics = ["/tip_measurement", "/link/tip_measurement", "/joint_command",
               "/link/joint_command"]
-    # lockstep: reliable control topics, so that every message lost is one the link dropped
-    relay = spawn(link_process_args(ASKED, "lockstep")[1:], name="link")
+    # lockstep: reliable control topics, so that every message lost is one the link dropped;
+    # SCHED_FIFO (where allowed) for the relay and the recorder, as `flexarm run --priority`
+    # gives the nodes: on a shared 2-core machine the other processes' load is otherwise part
+    # of the measured jitter
+    relay = spawn(link_process_args(ASKED, "lockstep", priority=PRIORITY)[1:], name="link")
     recorder = spawn(["-m", "flexarm_bringup.recorder", "--output", str(bag), "--executor",
-                      "single", "--ready-file", str(ready), "--topics", *topics,
+                      "single", "--priority", str(max(0, PRIORITY - 1)), "--ready-file", str(ready),
+                      "--topics", *topics,
                       "--qos", *[f"{t}=reliable,depth=1000" for t in topics]],
                      name="recorder")
 
@@ -252,11 +262,15 @@ def test_relay_delay_jitter_and_loss_measured_from_a_bag(spawn, rclpy_context, t
     for stream, source, sink in pairs:
         sent, delivered = recorded[source], recorded.get(sink, {})
         assert len(sent) == COUNT, f"{source}: {len(sent)} of {COUNT} recorded"
+        assert delivered and min(delivered) <= COUNT - MEASURED, f"{sink}: from {min(delivered)}"
+        first = min(delivered)
+        sent = {s: t for s, t in sent.items() if s >= first}
         drawn = model.draws(stream, sent)
         # exactly the messages the seeded model keeps cross the link
         assert set(delivered) == {s for s, d in drawn.items() if d is not None}
         assert streams[stream]["received"] == COUNT
-        assert streams[stream]["dropped"] == COUNT - len(delivered)
+        assert streams[stream]["dropped"] == sum(d is None for d in model.draws(
+            stream, range(COUNT)).values())
         loss = 1 - len(delivered) / len(sent)
         delays = sorted((delivered[s] - sent[s]) * 1e-9 for s in delivered)
         residual = sorted((delivered[s] - sent[s]) * 1e-9 - drawn[s] for s in delivered)
@@ -269,6 +283,9 @@ def test_relay_delay_jitter_and_loss_measured_from_a_bag(spawn, rclpy_context, t
               f"{jitter * 1e3:.3f} ms (stdev {statistics.stdev(delays) * 1e3:.3f}), loss "
               f"{loss:.2%}; relay's own delay p50 {residual[len(residual) // 2] * 1e6:.0f} us, "
               f"p99 {residual[int(0.99 * len(residual))] * 1e6:.0f} us")
-        assert loss == pytest.approx(ASKED.loss, rel=0.10)
+        # the loss over every message the relay received: fixed by the seed, so this checks the
+        # relay against what was asked without a sampling margin (the model's long-run rate is
+        # checked above over 40 000 draws); the bag's loss equals the model's by the set check
+        assert streams[stream]["dropped"] / COUNT == pytest.approx(ASKED.loss, rel=0.10)
         assert mean == pytest.approx(ASKED.delay, rel=0.10)
         assert jitter == pytest.approx(ASKED.jitter, rel=0.10)

@@ -42,6 +42,13 @@ def register(subparsers) -> None:
                    help="realtime: the plant applies each command S after its measurement and "
                         "the observer models it (loop_variant delay_compensated); default "
                         "0.012")
+    p.add_argument("--link-delay", default=None, metavar="T",
+                   help="put a relay between plant and observer (ros2 run flexarm_bringup link) "
+                        "with this mean one-way delay, e.g. 2ms (docs/network.md)")
+    p.add_argument("--link-jitter", default=None, metavar="T",
+                   help="standard deviation of the relay's delay, e.g. 0.5ms (normal)")
+    p.add_argument("--link-loss", default=None, metavar="P",
+                   help="fraction of control messages the relay drops, e.g. 1%%")
     p.add_argument("--plot", metavar="PNG",
                    help="plot the received joint and tip angles (paper style)")
     p.add_argument("--work-dir", metavar="DIR",
@@ -125,6 +132,12 @@ def cmd_run(args) -> int:
         if not (0.0 <= args.actuation_delay <= 1.0):
             raise ValueError(f"--actuation-delay must be in 0..1 s, got {args.actuation_delay}")
         config.actuation_delay = args.actuation_delay
+    if any(v is not None for v in (args.link_delay, args.link_jitter, args.link_loss)):
+        from ..link import LinkConfig, parse_fraction, parse_seconds
+
+        config.link = LinkConfig(delay=parse_seconds(args.link_delay or "0"),
+                                 jitter=parse_seconds(args.link_jitter or "0"),
+                                 loss=parse_fraction(args.link_loss or "0"))
 
     def on_domain(domain: int, picked: bool) -> None:
         if picked:
