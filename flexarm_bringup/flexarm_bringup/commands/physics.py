@@ -36,8 +36,11 @@ def register(subparsers) -> None:
     _add_json(p)
     p.set_defaults(func=cmd_modes)
 
-    p = subparsers.add_parser("bench", help="benchmarks (plant integrator vs solve_ivp DOP853)")
-    p.add_argument("what", choices=["plant"], help="what to benchmark")
+    p = subparsers.add_parser("bench", help="benchmarks (plant integrator vs solve_ivp DOP853; "
+                                            "loop: a sampling loop's timing over DDS)")
+    p.add_argument("what", choices=["plant", "loop"], help="what to benchmark")
+    p.add_argument("--dt", type=float, default=0.001, help="loop: sample period (s)")
+    p.add_argument("--priority", type=int, default=0, help="loop: SCHED_FIFO priority, 0 = none")
     p.add_argument("--case", action="append", help="case(s) to run (default: fig6..fig10)")
     p.add_argument("--tolerance", type=float, default=1e-6, help="target max error (rad, m)")
     p.add_argument("--duration", type=float, default=1.5, help="manoeuvre length (s)")
@@ -143,6 +146,10 @@ def cmd_modes(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.what == "loop":
+        from ..bench_loop import print_bench_loop
+
+        return print_bench_loop(args)
     from ..benchmarks import benchmark_case, single_core_note
 
     cases = args.case or list(PAPER_FIGURES)
