@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import sys
 import time
 
@@ -154,3 +155,65 @@ def test_namespace_pair_without_loss_has_no_table():
         assert link.counters("a") == {"udp_packets": 0, "dropped": 0}
         time.sleep(0.1)
     assert netns.leftovers() == []
+
+
+def _report(output: str) -> dict:
+    lines = [line for line in output.splitlines() if line.startswith("FLEXARM_REPORT ")]
+    assert lines, output[-2000:]
+    return json.loads(lines[-1].split(" ", 1)[1])
+
+
+@needs_netns
+@pytest.mark.skipif(shutil.which("plant") is None or shutil.which("observer") is None,
+                    reason="plant/observer executables not installed (make setup)")
+@pytest.mark.parametrize("loss_percent", [0, 2])
+def test_lockstep_across_a_lossy_veth_equals_simulate(spawn, ros_env, tmp_path, loss_percent):
+    """The real plant (namespace a) and observer (namespace b) in lockstep over a veth that
+    drops 2 % of the UDP packets: reliable QoS resends what was lost, so the run equals the
+    offline loop."""
+    from flexarm_bringup.cases import case_path
+    from flexarm_observer.simulation import simulate
+
+    dt, duration = 0.004, 0.4
+    case = str(case_path("fig8"))
+    # a second params file wins over the case file's values (a -p before it would not)
+    overrides = tmp_path / "overrides.yaml"
+    overrides.write_text(json.dumps({
+        "/**/plant": {"ros__parameters": {"timing_mode": "lockstep", "stop_time": duration}},
+        "/**/observer": {"ros__parameters": {"timing_mode": "lockstep", "use_sim_time": True,
+                                             "sample_period": dt}}}))
+    try:
+        with LinkNamespaces(loss_percent=loss_percent, work_dir=tmp_path / "dds") as link:
+            plant = spawn(link.command("a", [
+                shutil.which("plant"), "--ros-args", "--params-file", case,
+                "--params-file", str(overrides)]),
+                env=link.environment("a", ros_env), python=False, name="plant")
+            observer = spawn(link.command("b", [
+                shutil.which("observer"), "--ros-args", "--params-file", case,
+                "--params-file", str(overrides)]),
+                env=link.environment("b", ros_env), python=False, name="observer")
+            try:
+                deadline = time.monotonic() + 150
+                while "stop time reached" not in plant.output():
+                    assert plant.poll() is None, plant.output()[-2000:]
+                    assert observer.poll() is None, observer.output()[-2000:]
+                    assert time.monotonic() < deadline, plant.output()[-2000:]
+                    time.sleep(0.2)
+                counters = link.counters("a"), link.counters("b")
+            finally:
+                plant.stop()
+                observer.stop()
+    finally:
+        left = netns.leftovers()
+    assert left == [], f"left behind: {left}"
+    report = _report(plant.output())
+    offline = simulate("fig8", sample_period=dt, duration=duration).summary_dict()
+    print(f"\nlockstep across namespaces, {loss_percent} % loss: {report['samples']} samples in "
+          f"{report['wall_time_s']:.1f} s; nft drops a->b {counters[0]}, b->a {counters[1]}")
+    assert (counters[0]["dropped"] + counters[1]["dropped"] > 0) == (loss_percent > 0)
+    assert report["status"] == "hold" and report["plant_time_s"] == pytest.approx(duration)
+    assert report["samples"] == offline["samples"] == round(duration / dt)
+    a, b = report["final_state"], offline["final_state"]
+    for key in ("theta", "phi", "theta_dot", "phi_dot"):
+        assert abs(a[key] - b[key]) <= 1e-9, key
+    assert max(abs(x - y) for x, y in zip(a["tip"], b["tip"])) <= 1e-9
