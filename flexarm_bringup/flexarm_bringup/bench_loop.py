@@ -103,8 +103,7 @@ def _p(values: np.ndarray, q: float) -> float | None:
 
 
 def loop_statistics(dt: float, publish_times: Sequence[float], reply_times: dict[int, float],
-                    ticks: Sequence[int] | None = None, overruns: int | None = None
-                    ) -> dict[str, Any]:
+                    ticks: int | None = None, overruns: int | None = None) -> dict[str, Any]:
     """The figures of one run.
 
     Parameters
@@ -112,16 +111,16 @@ def loop_statistics(dt: float, publish_times: Sequence[float], reply_times: dict
     dt : the period asked, s.
     publish_times : instant of each sample published, s (sample ``i`` has sequence ``i``).
     reply_times : ``{sequence: instant its reply arrived}``, s (same clock).
-    ticks : the schedule tick of each sample (absolute schedule); None: inferred from the
-        intervals (a timer: an interval of n periods, rounded, means n - 1 missed ticks).
+    ticks : how many ticks the schedule had (absolute schedule: each is sampled or missed);
+        None: the missed ticks are inferred from the intervals (a timer: an interval of n
+        periods, rounded, means n - 1 missed ticks).
     overruns : the schedule's overrun count; None: intervals of 1.5 dt or more.
     """
     times = np.asarray(publish_times, dtype=float)
     intervals = np.diff(times)
     errors = np.abs(intervals - dt)
     if ticks is not None:
-        steps = np.diff(np.asarray(ticks, dtype=int))
-        missed = int(np.sum(steps - 1))
+        missed = int(ticks) - int(times.size)
     else:
         periods = np.maximum(np.rint(intervals / dt), 1)
         missed = int(np.sum(periods - 1))
@@ -208,7 +207,6 @@ def run_ping(variant: str, dt: float, duration: float, priority: int, out: Path)
     pub_qos, sub_qos = _qos()
     pub = node.create_publisher(TipMeasurement, "bench/ping", pub_qos)
     publish_times: list[float] = []
-    ticks: list[int] = []
     replies: dict[int, float] = {}
     clock = time.monotonic
 
@@ -257,7 +255,6 @@ def run_ping(variant: str, dt: float, duration: float, priority: int, out: Path)
                 tick = schedule.next()
                 if tick.index >= count:
                     break
-                ticks.append(tick.index)
                 sample()
             stop.set()
 
@@ -274,7 +271,7 @@ def run_ping(variant: str, dt: float, duration: float, priority: int, out: Path)
 
     sched_other()
     stats = loop_statistics(dt, publish_times, replies,
-                            ticks if variant == "absolute" else None,
+                            count if variant == "absolute" else None,
                             schedule.overruns if variant == "absolute" else None)
     stats["variant"] = variant
     out.write_text(json.dumps(stats))

@@ -73,8 +73,9 @@ def test_loop_statistics_counts_missed_samples_and_latency():
     assert inferred["samples"] == 5
     assert inferred["latency_max_s"] == pytest.approx(0.0006)
     assert inferred["period_error_max_s"] == pytest.approx(0.002)
-    scheduled = loop_statistics(dt, times, replies, ticks=[0, 1, 2, 5, 6], overruns=1)
-    assert scheduled["missed_samples"] == 2 and scheduled["overruns"] == 1
+    # a schedule of 9 ticks that sampled 5 of them (a late start, two skipped, two at the end)
+    scheduled = loop_statistics(dt, times, replies, ticks=9, overruns=2)
+    assert scheduled["missed_samples"] == 4 and scheduled["overruns"] == 2
 
 
 def test_bench_loop_command_reports_both_variants(ros_env):
@@ -84,10 +85,10 @@ def test_bench_loop_command_reports_both_variants(ros_env):
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout)
     # 1 s at 2 ms: the timer publishes 500 samples (late ticks delay it); the schedule has
-    # 500 ticks, each either sampled or skipped
+    # 500 ticks and skips a tick only on an overrun, which it counts
     assert result["timer"]["samples"] == 500
     absolute = result["absolute"]
-    assert absolute["samples"] + absolute["missed_samples"] == 500
+    assert 0 < absolute["samples"] <= 500
     assert (absolute["overruns"] == 0) == (absolute["missed_samples"] == 0)
     for variant in ("timer", "absolute"):
         figures = result[variant]
