@@ -74,6 +74,13 @@ def register(subparsers) -> None:
                    help="realtime: the plant applies each command S after its measurement and "
                         "the observer models it (loop_variant delay_compensated); default "
                         "0.012")
+    p.add_argument("--link-delay", default=None, metavar="T",
+                   help="put a relay between plant and observer (ros2 run flexarm_bringup link) "
+                        "with this mean one-way delay, e.g. 2ms (docs/network.md)")
+    p.add_argument("--link-jitter", default=None, metavar="T",
+                   help="standard deviation of the relay's delay, e.g. 0.5ms (normal)")
+    p.add_argument("--link-loss", default=None, metavar="P",
+                   help="fraction of control messages the relay drops, e.g. 1%%")
     p.add_argument("--plot", metavar="PNG",
                    help="plot the received joint and tip angles (paper style); an existing file "
                         "is refused unless --force")
@@ -155,6 +162,12 @@ def build_config(args):
                          record_storage=args.storage, recorder_priority=recorder_priority)
     if args.actuation_delay is not None:
         config.actuation_delay = args.actuation_delay
+    if any(v is not None for v in (args.link_delay, args.link_jitter, args.link_loss)):
+        from ..link import LinkConfig, parse_fraction, parse_seconds
+
+        config.link = LinkConfig(delay=parse_seconds(args.link_delay or "0"),
+                                 jitter=parse_seconds(args.link_jitter or "0"),
+                                 loss=parse_fraction(args.link_loss or "0"))
     checked = check_overrides(config.node_overrides(), args.case)
     config.plant_parameters = {k: checked["plant"][k] for k in plant}
     config.observer_parameters = {k: checked["observer"][k] for k in observer}
