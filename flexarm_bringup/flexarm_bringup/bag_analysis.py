@@ -127,6 +127,13 @@ def _resolve_path(path: str | os.PathLike[str]) -> Path:
     if not bag.exists():
         raise BagError(f"{bag}: no such bag (directory or .mcap/.db3 file)")
     if bag.is_dir():
+        if not (bag / "metadata.yaml").is_file() and any(bag.glob("*.mcap")):
+            from .recording import ReindexError, reindex  # a killed recorder: rebuild it
+
+            try:
+                reindex(bag)
+            except ReindexError as error:
+                raise BagError(f"{bag}: no metadata.yaml and cannot reindex: {error}") from None
         if not (bag / "metadata.yaml").is_file():
             storage = sorted(p.name for p in bag.iterdir() if p.suffix in (".mcap", ".db3"))
             hint = (

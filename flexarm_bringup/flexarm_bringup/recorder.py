@@ -1,6 +1,7 @@
 """``recorder``: records topics to a rosbag2 bag (``ros2 run flexarm_bringup recorder``).
 
-    recorder --output DIR [--storage mcap|sqlite3] [--topics T ...] [--all] [--mirrors]
+    recorder --output DIR [--storage mcap|sqlite3] [--topics standard|control|T ...] [--all]
+             [--mirrors]
              [--qos TOPIC=POLICIES ...] [--qos-profile-overrides-path FILE]
              [--report FILE] [--ready-file FILE] [--duration S] [--meta KEY=VALUE ...]
              [--ros-args ...]
@@ -21,9 +22,9 @@ from pathlib import Path
 
 from .recording import (
     DEFAULT_DEPTH,
-    DEFAULT_TOPICS,
     MIRROR_TOPICS,
     STORAGES,
+    TOPIC_SETS,
     RecorderError,
     parse_qos_override,
 )
@@ -39,12 +40,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-s", "--storage", choices=sorted(STORAGES), default="mcap")
     parser.add_argument(
         "--topics", nargs="+", metavar="T",
-        help=f"topics to record (default: {' '.join(DEFAULT_TOPICS)})",
+        help="topics to record, or a set: " + "; ".join(
+            f"{name} = {' '.join(topics)}" for name, topics in TOPIC_SETS.items())
+             + " (default: standard)",
     )
     parser.add_argument("-a", "--all", action="store_true", help="record every visible topic")
     parser.add_argument(
         "--mirrors", action="store_true",
-        help=f"also record the standard-type mirrors ({' '.join(MIRROR_TOPICS)})",
+        help=f"also record the standard-type mirrors ({' '.join(MIRROR_TOPICS)}; in the "
+             "standard set already)",
     )
     parser.add_argument(
         "--types", nargs="+", metavar="TOPIC=TYPE", default=[],

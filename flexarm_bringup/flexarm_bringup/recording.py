@@ -1,7 +1,18 @@
 """``BagRecorder``: an rclpy node that records topics into a rosbag2 bag, as ``ros2 bag record``.
 
-The bag is written through the ``rosbags`` library (rosbag2 format version 9, MCAP by default,
-sqlite3 on request), so ``ros2 bag info`` / ``ros2 bag play`` on a ROS 2 machine read it:
+The bag is a rosbag2 bag (format version 9, MCAP by default, sqlite3 on request) with the
+fields rosbag2's own writer puts in it, so ``ros2 bag info`` / ``ros2 bag play``, Foxglove and
+``mcap-ros2-support`` read it as one of theirs:
+
+- MCAP (:class:`McapBagWriter`, on the ``mcap`` library): header profile ``ros2`` and library
+  :data:`MCAP_LIBRARY` (what rosbag2's MCAP plugin writes through libmcap), one ``ros2msg``
+  schema per type, ``cdr`` channels with the metadata ``offered_qos_profiles`` and
+  ``topic_type_hash`` (RIHS01), uncompressed chunks, a ``rosbag2`` metadata record holding
+  the serialised bag metadata (written at open and again at close, as rosbag2 does);
+  ``metadata.yaml`` says ``ros_distro`` :func:`ros_distro` (``$ROS_DISTRO``, else ``kilted``,
+  the distribution of the wheels). The writer flushes its chunk every second, so a killed
+  recorder leaves at most about a second unwritten; :func:`reindex` rebuilds such a bag;
+- sqlite3: the ``rosbags`` writer, with ``ros_distro`` set the same way afterwards;
 
 - subscriptions are created with ``raw=True`` and the CDR bytes are written as received (no
   deserialisation or serialisation on the hot path); the bag timestamp is the reception time
@@ -26,6 +37,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import struct
 import threading
 import time
 from collections.abc import Iterable, Mapping, Sequence
@@ -53,13 +65,22 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 
 from .bag_types import MessageTypeError, make_typestore, message_definition, normalize_type
 
-#: Control and state topics of the node graph (issue 4) plus what ``ros2 bag`` users expect.
+#: Control and state topics of the node graph plus what ``ros2 bag`` users expect.
 CONTROL_TOPICS = ("/tip_measurement", "/joint_command")
 STATE_TOPICS = ("/plant_state", "/observer_state")
+#: The start handshake and the plant's account of every command it received.
+HANDSHAKE_TOPICS = ("/observer_ready", "/actuation")
 SYSTEM_TOPICS = ("/parameter_events", "/rosout", "/clock")
-#: Standard-type mirrors of the plant (for RViz & co.); recorded on request.
+#: Standard-type mirrors of the plant (what Foxglove, PlotJuggler and RViz show).
 MIRROR_TOPICS = ("/joint_states", "/tip_point", "/arm_markers")
-DEFAULT_TOPICS = CONTROL_TOPICS + STATE_TOPICS + SYSTEM_TOPICS
+#: ``--topics standard``, the default: everything the graph publishes.
+STANDARD_TOPICS = CONTROL_TOPICS + STATE_TOPICS + HANDSHAKE_TOPICS + SYSTEM_TOPICS + MIRROR_TOPICS
+#: ``--topics control``: the graph's own topics without the mirrors.
+CONTROL_ONLY_TOPICS = CONTROL_TOPICS + STATE_TOPICS + HANDSHAKE_TOPICS + SYSTEM_TOPICS
+DEFAULT_TOPICS = STANDARD_TOPICS
+#: Names that ``topics`` may contain for a whole set.
+TOPIC_SETS = {"standard": STANDARD_TOPICS, "control": CONTROL_ONLY_TOPICS,
+              "mirrors": MIRROR_TOPICS}
 
 #: Types of the node graph's topics (by last name component, so namespaced graphs too), for
 #: subscribing before the publishers exist.
@@ -68,6 +89,8 @@ KNOWN_TYPES = {
     "joint_command": "flexarm_interfaces/msg/JointCommand",
     "plant_state": "flexarm_interfaces/msg/PlantState",
     "observer_state": "flexarm_interfaces/msg/ObserverState",
+    "observer_ready": "flexarm_interfaces/msg/ObserverReady",
+    "actuation": "flexarm_interfaces/msg/ActuationEvent",
     "parameter_events": "rcl_interfaces/msg/ParameterEvent",
     "rosout": "rcl_interfaces/msg/Log",
     "clock": "rosgraph_msgs/msg/Clock",
@@ -76,7 +99,11 @@ KNOWN_TYPES = {
     "arm_markers": "visualization_msgs/msg/MarkerArray",
 }
 
-STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
+#: The storages the recorder writes (rosbag2 storage identifiers).
+STORAGES = ("mcap", "sqlite3")
+
+#: How often (s) the recorder writes its MCAP chunk in progress to the file.
+FLUSH_PERIOD = 1.0
 
 #: KEEP_LAST depth of every subscription: 10 s of a 1 kHz topic may queue up in the reader
 #: before anything is dropped (samples are small; Fast DDS allocates them on demand).
@@ -88,6 +115,376 @@ BAG_VERSION = 9
 
 class RecorderError(RuntimeError):
     """The recorder cannot start (bad output path, unknown storage, ...)."""
+
+
+# -- the bag writers -----------------------------------------------------------------------------
+
+#: The MCAP header's library field as rosbag2 writes it: its MCAP plugin writes through libmcap
+#: (mcap_vendor of Kilted: MCAP C++ 1.4.2), whose writer fills in ``"libmcap <version>"``. The
+#: bag names its real writer in ``custom_data["recorded_by"]``.
+MCAP_LIBRARY = "libmcap 1.4.2"
+#: MCAP profile of ROS 2 bags.
+MCAP_PROFILE = "ros2"
+#: Chunk size (bytes): libmcap's default, which rosbag2 keeps (768 KiB).
+MCAP_CHUNK_SIZE = 768 * 1024
+#: Distribution written into ``ros_distro`` when ``$ROS_DISTRO`` is not set: that of the wheels.
+DEFAULT_ROS_DISTRO = "kilted"
+
+
+def ros_distro() -> str:
+    """``$ROS_DISTRO`` (what rosbag2's writer stores), else :data:`DEFAULT_ROS_DISTRO`."""
+    return os.environ.get("ROS_DISTRO") or DEFAULT_ROS_DISTRO
+
+
+def _dump_qos(profiles: Sequence[Qos]) -> list[dict[str, Any]]:
+    from rosbags.rosbag2.metadata import dump_qos_v9
+
+    return dump_qos_v9(list(profiles))
+
+
+def _yaml_text(data: Any) -> str:
+    from io import StringIO
+
+    from ruamel.yaml import YAML
+
+    yaml = YAML(typ="safe")
+    yaml.default_flow_style = False
+    yaml.width = 4096  # one line per value, as yaml-cpp writes it
+    out = StringIO()
+    yaml.dump(data, out)
+    return out.getvalue()
+
+
+@dataclass
+class BagConnection:
+    """One topic of a bag being written (a channel of the MCAP file)."""
+
+    id: int
+    topic: str
+    msgtype: str
+    msgdef: str
+    digest: str  # RIHS01 type hash
+    offered: list[Qos]
+    count: int = 0
+
+
+def bag_metadata(
+    *,
+    storage: str,
+    file_name: str,
+    connections: Iterable[BagConnection],
+    start_ns: int,
+    end_ns: int,
+    custom_data: Mapping[str, str],
+    distro: str | None = None,
+) -> dict[str, Any]:
+    """``rosbag2_bagfile_information`` of a version 9 bag (the layout of rosbag2's YAML)."""
+    connections = list(connections)
+    count = sum(c.count for c in connections)
+    if count == 0:
+        start_ns = end_ns = 0
+    duration = max(0, end_ns - start_ns)
+    return {
+        "version": BAG_VERSION,
+        "storage_identifier": storage,
+        "duration": {"nanoseconds": duration},
+        "starting_time": {"nanoseconds_since_epoch": start_ns},
+        "message_count": count,
+        "topics_with_message_count": [
+            {
+                "topic_metadata": {
+                    "name": c.topic,
+                    "type": c.msgtype,
+                    "serialization_format": "cdr",
+                    "offered_qos_profiles": _dump_qos(c.offered),
+                    "type_description_hash": c.digest,
+                },
+                "message_count": c.count,
+            }
+            for c in connections
+        ],
+        "compression_format": "",
+        "compression_mode": "",
+        "relative_file_paths": [file_name],
+        "files": [{"path": file_name, "starting_time": {"nanoseconds_since_epoch": start_ns},
+                   "duration": {"nanoseconds": duration}, "message_count": count}],
+        # rosbag2 decodes custom_data as a map: never null
+        "custom_data": dict(custom_data),
+        "ros_distro": distro or ros_distro(),
+    }
+
+
+def write_metadata_yaml(bag: Path, info: Mapping[str, Any]) -> Path:
+    """``metadata.yaml`` of a bag directory (written atomically)."""
+    path = bag / "metadata.yaml"
+    tmp = path.with_suffix(".yaml.tmp")
+    tmp.write_text(_yaml_text({"rosbag2_bagfile_information": dict(info)}), "utf8")
+    tmp.replace(path)
+    return path
+
+
+class McapBagWriter:
+    """A rosbag2 bag directory with MCAP storage, laid out as rosbag2's MCAP plugin writes it.
+
+    ``bag/`` gets ``bag.mcap`` at :meth:`open` and ``metadata.yaml`` at :meth:`close`. Not
+    thread-safe (the recorder writes under its lock).
+    """
+
+    storage = "mcap"
+
+    def __init__(self, path: str | os.PathLike[str], *, chunk_size: int = MCAP_CHUNK_SIZE):
+        self.path = Path(path)
+        self.file_path = self.path / f"{self.path.name}.mcap"
+        self.chunk_size = int(chunk_size)
+        self.custom_data: dict[str, str] = {}
+        self.connections: list[BagConnection] = []
+        self._schemas: dict[str, int] = {}
+        self._stream = None
+        self._mcap = None
+        self.start_ns: int | None = None
+        self.end_ns = 0
+
+    def set_custom_data(self, key: str, value: str) -> None:
+        self.custom_data[str(key)] = str(value)
+
+    def _metadata(self) -> dict[str, Any]:
+        return bag_metadata(storage=self.storage, file_name=self.file_path.name,
+                            connections=self.connections, start_ns=self.start_ns or 0,
+                            end_ns=self.end_ns, custom_data=self.custom_data)
+
+    def _write_bag_record(self) -> None:
+        self._mcap.add_metadata("rosbag2", {"serialized_metadata": _yaml_text(self._metadata())})
+
+    def open(self) -> None:
+        from mcap.writer import CompressionType
+        from mcap.writer import Writer as McapWriter
+
+        self.path.mkdir(parents=True, exist_ok=False)
+        self._stream = open(self.file_path, "xb")  # noqa: SIM115 - closed in close()
+        self._mcap = McapWriter(self._stream, chunk_size=self.chunk_size,
+                                compression=CompressionType.NONE)
+        self._mcap.start(profile=MCAP_PROFILE, library=MCAP_LIBRARY)
+        self._write_bag_record()  # ros_distro and custom_data survive a killed recorder
+        self._mcap.flush()
+
+    def add_connection(self, topic: str, msgtype: str, *, msgdef: str, rihs01: str,
+                       serialization_format: str = "cdr",
+                       offered_qos_profiles: Sequence[Qos] = ()) -> BagConnection:
+        if serialization_format != "cdr":
+            raise RecorderError(f"{topic}: only cdr is supported, got {serialization_format}")
+        schema_id = self._schemas.get(msgtype)
+        if schema_id is None:
+            schema_id = self._mcap.register_schema(msgtype, "ros2msg", msgdef.encode())
+            self._schemas[msgtype] = schema_id
+        metadata = {
+            "offered_qos_profiles": _yaml_text(_dump_qos(offered_qos_profiles)).strip(),
+            "topic_type_hash": rihs01,
+        }
+        channel = self._mcap.register_channel(topic, "cdr", schema_id, metadata)
+        connection = BagConnection(channel, topic, msgtype, msgdef, rihs01,
+                                   list(offered_qos_profiles))
+        self.connections.append(connection)
+        return connection
+
+    def write(self, connection: BagConnection, timestamp: int, data: bytes) -> None:
+        self._mcap.add_message(connection.id, timestamp, bytes(data), timestamp)
+        connection.count += 1
+        if self.start_ns is None or timestamp < self.start_ns:
+            self.start_ns = timestamp
+        if timestamp > self.end_ns:
+            self.end_ns = timestamp
+
+    def flush(self) -> None:
+        """Write the chunk in progress to the file (a killed process loses only what came after)."""
+        if self._mcap is not None:
+            self._mcap.flush()
+
+    def close(self) -> None:
+        if self._mcap is None:
+            return
+        self._write_bag_record()
+        self._mcap.finish()
+        self._stream.close()
+        self._mcap = None
+        write_metadata_yaml(self.path, self._metadata())
+
+
+class Sqlite3BagWriter:
+    """A rosbag2 bag with sqlite3 storage through ``rosbags``, ``ros_distro`` set as rosbag2's."""
+
+    storage = "sqlite3"
+
+    def __init__(self, path: str | os.PathLike[str]):
+        self.path = Path(path)
+        self._writer = Writer(self.path, version=BAG_VERSION, storage_plugin=StoragePlugin.SQLITE3)
+        self._connections: dict[int, Any] = {}
+
+    def set_custom_data(self, key: str, value: str) -> None:
+        self._writer.set_custom_data(str(key), str(value))
+
+    def open(self) -> None:
+        self._writer.open()
+
+    def add_connection(self, topic, msgtype, **kwargs):
+        return self._writer.add_connection(topic, msgtype, **kwargs)
+
+    def write(self, connection, timestamp: int, data: bytes) -> None:
+        self._writer.write(connection, timestamp, data)
+
+    def flush(self) -> None:
+        """Nothing to do: every message is in the database when written."""
+
+    def close(self) -> None:
+        import sqlite3
+
+        self._writer.close()
+        distro = ros_distro()
+        meta_path = self.path / "metadata.yaml"
+        info = _load_yaml(meta_path)["rosbag2_bagfile_information"]
+        info["ros_distro"] = distro
+        write_metadata_yaml(self.path, info)
+        database = sqlite3.connect(self.path / info["relative_file_paths"][0])
+        try:
+            with database:
+                database.execute("UPDATE schema SET ros_distro = ?", (distro,))
+                database.execute("UPDATE metadata SET metadata = ?",
+                                 (_yaml_text(info).strip(),))
+        finally:
+            database.close()
+
+
+def _load_yaml(path: Path) -> Any:
+    from ruamel.yaml import YAML
+
+    return YAML(typ="safe").load(path.read_text())
+
+
+# -- reindex: a bag whose recorder was killed ---------------------------------------------------
+
+
+class ReindexError(RuntimeError):
+    """No usable MCAP data (not an MCAP file, or nothing in it)."""
+
+
+def reindex(bag: str | os.PathLike[str]) -> dict[str, Any]:
+    """Rebuild ``metadata.yaml`` (and the MCAP summary) of a bag whose recorder did not close it.
+
+    The equivalent of ``ros2 bag reindex`` for our MCAP bags: the records are read in file order
+    up to the first incomplete one (a killed writer leaves a cut-off tail); schemas, channels
+    (with their ``offered_qos_profiles`` and ``topic_type_hash``), messages and the last
+    ``rosbag2`` metadata record (``custom_data``, ``ros_distro``) are collected, then the file is
+    written again complete (summary, statistics, indexes; the original is kept as
+    ``<name>.mcap.unindexed``) and ``metadata.yaml`` is written. Returns
+    ``{"bag", "messages", "topics": {topic: count}, "truncated_bytes"}``.
+    """
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    bag = Path(bag)
+    files = sorted(bag.glob("*.mcap"))
+    if not files:
+        raise ReindexError(f"{bag}: no .mcap file to reindex")
+    if len(files) > 1:
+        raise ReindexError(f"{bag}: several .mcap files ({', '.join(f.name for f in files)})")
+    source = files[0]
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    messages: list[Message] = []
+    bag_record: dict[str, Any] | None = None
+    profile, library = MCAP_PROFILE, MCAP_LIBRARY
+    size = source.stat().st_size
+    consumed = 0
+    with source.open("rb") as handle:
+        reader = StreamReader(handle, skip_magic=False)
+        try:
+            for record in reader.records:
+                consumed = handle.tell()
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message):
+                    messages.append(record)
+                elif isinstance(record, Metadata) and record.name == "rosbag2":
+                    text = record.metadata.get("serialized_metadata", "")
+                    if text:
+                        from ruamel.yaml import YAML
+
+                        bag_record = YAML(typ="safe").load(text)
+                elif type(record).__name__ == "Header":
+                    profile, library = record.profile, record.library
+        except (McapError, EOFError, ValueError, struct.error):
+            pass  # the cut-off tail of a killed writer
+    if not channels:
+        raise ReindexError(f"{source}: no MCAP channel could be read")
+    messages.sort(key=lambda m: m.log_time)
+    custom = dict((bag_record or {}).get("custom_data") or {})
+    distro = (bag_record or {}).get("ros_distro") or ros_distro()
+    custom.setdefault("reindexed", "true")
+
+    from mcap.writer import CompressionType
+    from mcap.writer import Writer as McapWriter
+
+    unindexed = source.with_name(source.name + ".unindexed")
+    source.replace(unindexed)
+    by_channel: dict[int, BagConnection] = {}
+    with source.open("xb") as out:
+        writer = McapWriter(out, chunk_size=MCAP_CHUNK_SIZE, compression=CompressionType.NONE)
+        writer.start(profile=profile, library=library)
+        schema_ids = {}
+        for sid, schema in schemas.items():
+            schema_ids[sid] = writer.register_schema(schema.name, schema.encoding, schema.data)
+        for cid, channel in channels.items():
+            new_id = writer.register_channel(channel.topic, channel.message_encoding,
+                                             schema_ids.get(channel.schema_id, 0),
+                                             dict(channel.metadata))
+            schema = schemas.get(channel.schema_id)
+            qos = channel.metadata.get("offered_qos_profiles", "")
+            by_channel[cid] = BagConnection(
+                new_id, channel.topic, schema.name if schema else "",
+                schema.data.decode() if schema else "", channel.metadata.get(
+                    "topic_type_hash", ""), _parse_qos_text(qos))
+        for message in messages:
+            connection = by_channel.get(message.channel_id)
+            if connection is None:
+                continue
+            writer.add_message(connection.id, message.log_time, message.data,
+                               message.publish_time, message.sequence)
+            connection.count += 1
+        start = messages[0].log_time if messages else 0
+        end = messages[-1].log_time if messages else 0
+        info = bag_metadata(storage="mcap", file_name=source.name,
+                            connections=by_channel.values(), start_ns=start, end_ns=end,
+                            custom_data=custom, distro=distro)
+        writer.add_metadata("rosbag2", {"serialized_metadata": _yaml_text(info)})
+        writer.finish()
+    write_metadata_yaml(bag, info)
+    return {
+        "bag": str(bag),
+        "messages": sum(c.count for c in by_channel.values()),
+        "topics": {c.topic: c.count for c in by_channel.values()},
+        "truncated_bytes": size - consumed,
+        "unindexed": str(unindexed),
+    }
+
+
+def _parse_qos_text(text: str) -> list[Qos]:
+    """``offered_qos_profiles`` channel metadata (rosbag2 v9 YAML) back to rosbags ``Qos``."""
+    if not text:
+        return []
+    from rosbags.rosbag2.metadata import parse_qos
+
+    try:
+        return list(parse_qos(_load_yaml_text(text)))
+    except Exception:  # noqa: BLE001 - a bad profile only loses the QoS, not the bag
+        return []
+
+
+def _load_yaml_text(text: str) -> Any:
+    from ruamel.yaml import YAML
+
+    return YAML(typ="safe").load(text)
 
 
 def _qos_time(duration) -> QosTime:
@@ -222,6 +619,16 @@ def apply_override(qos: QoSProfile, override: Mapping[str, Any]) -> QoSProfile:
     )
 
 
+def expand_topics(topics: Iterable[str]) -> list[str]:
+    """Topic names with the set names of :data:`TOPIC_SETS` (``standard``, ...) expanded."""
+    out: list[str] = []
+    for topic in topics:
+        for name in TOPIC_SETS.get(topic, (topic,)):
+            if name not in out:
+                out.append(name)
+    return out
+
+
 class BagRecorder(Node):
     """Record topics into a rosbag2 bag at ``output`` (a directory that must not exist yet).
 
@@ -230,10 +637,11 @@ class BagRecorder(Node):
     output : path of the bag directory (created; ``metadata.yaml`` and ``<name>.mcap`` or
         ``<name>.db3`` inside).
     storage : ``"mcap"`` (default, rosbag2's default) or ``"sqlite3"``.
-    topics : topic names to record (default :data:`DEFAULT_TOPICS`; relative names are resolved
-        against the node's namespace, remappings apply).
+    topics : topic names to record, or set names of :data:`TOPIC_SETS` (default
+        :data:`STANDARD_TOPICS`: the graph's topics, the handshake, the system topics and the
+        mirrors; relative names are resolved against the node's namespace, remappings apply).
     all_topics : record every (non-hidden) topic that appears, like ``ros2 bag record -a``.
-    mirrors : also record :data:`MIRROR_TOPICS`.
+    mirrors : also record :data:`MIRROR_TOPICS` (part of the default set already).
     types : ``{topic: msgtype}`` to use instead of the type announced on the graph.
     qos_overrides : ``{topic: override}`` (see :func:`parse_qos_override`) applied on top of the
         adapted QoS. A topic with an override and a known type (``types`` or
@@ -276,7 +684,7 @@ class BagRecorder(Node):
             raise RecorderError(f"{self.output} exists already; give a new bag directory")
         self.storage = storage
         self.all_topics = bool(all_topics)
-        wanted = list(DEFAULT_TOPICS if topics is None else topics)
+        wanted = expand_topics(DEFAULT_TOPICS if topics is None else topics)
         if mirrors:
             wanted += [t for t in MIRROR_TOPICS if t not in wanted]
         self.wanted: list[str] = []
@@ -302,21 +710,28 @@ class BagRecorder(Node):
         self.started_ns = time.time_ns()
         self.closed_ns: int | None = None
 
-        self.writer = Writer(self.output, version=BAG_VERSION, storage_plugin=STORAGES[storage])
-        # never an empty custom_data: rosbags writes that as null, and rosbag2 decodes the
-        # field as a map (yaml-cpp refuses null for a map)
+        if storage == "mcap":
+            self.writer = McapBagWriter(self.output)
+        else:
+            self.writer = Sqlite3BagWriter(self.output)
         self.writer.set_custom_data("recorded_by", f"flexarm_bringup recorder ({node_name})")
         for key, value in (custom_data or {}).items():
             self.writer.set_custom_data(str(key), str(value))
         try:
             self.writer.open()
-        except Exception as error:  # noqa: BLE001 - rosbags raises several kinds
+        except Exception as error:  # noqa: BLE001 - the writers raise several kinds
             raise RecorderError(f"cannot create bag {self.output}: {error}") from None
 
         self._subscribe_early()
         self._write_ready_file()
         self._discover()
         self._discovery_timer = self.create_timer(discovery_period, self._discover)
+        self._flush_timer = self.create_timer(FLUSH_PERIOD, self._flush)
+
+    def _flush(self) -> None:
+        with self._lock:
+            if not self._closed:
+                self.writer.flush()
 
     # -- discovery ---------------------------------------------------------------------------
 
@@ -484,10 +899,11 @@ class BagRecorder(Node):
                 return
             self._closed = True
             self.closed_ns = time.time_ns()
-            try:
-                self._discovery_timer.cancel()
-            except Exception:  # noqa: BLE001 - already destroyed with the context
-                pass
+            for timer in (self._discovery_timer, self._flush_timer):
+                try:
+                    timer.cancel()
+                except Exception:  # noqa: BLE001 - already destroyed with the context
+                    pass
             for record in self.records.values():  # subscribed, nothing received: list it
                 if record.connection is None:
                     self._connection_for(record)

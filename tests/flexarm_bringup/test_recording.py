@@ -22,9 +22,11 @@ import yaml
 
 from flexarm_bringup.bag_types import find_interface_file
 
-HERE = Path(__file__).resolve().parent
-PEER = HERE / "_recording_peer.py"
+TESTS = Path(__file__).resolve().parents[1]
+PEER = TESTS / "_recording_peer.py"
 TOPICS = ("/tip_measurement", "/joint_command", "/plant_state", "/observer_state")
+#: What rosbag2 stores: $ROS_DISTRO; the wheels do not set it and are Kilted builds.
+EXPECTED_DISTRO = __import__("os").environ.get("ROS_DISTRO") or "kilted"
 TYPES = {
     "/tip_measurement": "flexarm_interfaces/msg/TipMeasurement",
     "/joint_command": "flexarm_interfaces/msg/JointCommand",
@@ -84,10 +86,13 @@ def bag_sequences(bag: Path) -> dict[str, list[int]]:
 def check_mcap(path: Path, expected_counts: dict[str, int]) -> None:
     from mcap.reader import make_reader
 
+    from flexarm_bringup.recording import MCAP_LIBRARY
+
     with path.open("rb") as handle:
         reader = make_reader(handle)
         header = reader.get_header()
         assert header.profile == "ros2"
+        assert header.library == MCAP_LIBRARY
         summary = reader.get_summary()
         assert summary is not None, "MCAP without a summary section (not closed?)"
         schemas = {s.id: s for s in summary.schemas.values()}
@@ -102,11 +107,16 @@ def check_mcap(path: Path, expected_counts: dict[str, int]) -> None:
             profiles = yaml.safe_load(channel.metadata["offered_qos_profiles"])
             assert isinstance(profiles, list) and profiles
             assert profiles[0]["reliability"] in ("reliable", "best_effort")
+            # the type hash rosidl generated, as rosbag2's MCAP plugin stores it per channel
+            assert channel.metadata["topic_type_hash"] == installed_hash(msgtype), topic
         counts = summary.statistics.channel_message_counts
         for topic, count in expected_counts.items():
             assert counts[channels[topic].id] == count
-        metadata = [m.name for m in reader.iter_metadata()]
-        assert "rosbag2" in metadata
+        records = [m for m in reader.iter_metadata() if m.name == "rosbag2"]
+        assert records, "no rosbag2 metadata record"
+        serialized = yaml.safe_load(records[-1].metadata["serialized_metadata"])
+        assert serialized["ros_distro"] == EXPECTED_DISTRO
+        assert serialized["message_count"] == summary.statistics.message_count
         # every message record is readable by the mcap library too
         seen = sum(1 for _ in reader.iter_messages())
         assert seen == summary.statistics.message_count
@@ -131,13 +141,24 @@ def check_sqlite3(path: Path, expected_counts: dict[str, int]) -> None:
             "SELECT topic_type, encoding FROM message_definitions"))
         for msgtype in TYPES.values():
             assert definitions[msgtype] == "ros2msg"
+        (distro,) = connection.execute("SELECT ros_distro FROM schema").fetchone()
+        assert distro == EXPECTED_DISTRO
+        (stored,) = connection.execute("SELECT metadata FROM metadata").fetchone()
+        assert yaml.safe_load(stored)["ros_distro"] == EXPECTED_DISTRO
     finally:
         connection.close()
+
+
+def installed_hash(msgtype: str) -> str:
+    """The RIHS01 hash rosidl generated for an installed interface (what rclpy announces)."""
+    description = json.loads(find_interface_file(msgtype).with_suffix(".json").read_text())
+    return description["type_hashes"][0]["hash_string"]
 
 
 def check_metadata(bag: Path, storage: str, expected_counts: dict[str, int]) -> None:
     meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert meta["version"] == 9
+    assert meta["ros_distro"] == EXPECTED_DISTRO
     # rosbag2 reads custom_data as a map: never null
     assert isinstance(meta["custom_data"], dict) and meta["custom_data"]
     assert meta["storage_identifier"] == storage
@@ -190,8 +211,7 @@ def test_recorder_records_every_message(spawn, tmp_path, storage, qos):
     hashes = {t["topic_metadata"]["name"]: t["topic_metadata"]["type_description_hash"]
               for t in meta["topics_with_message_count"]}
     for topic, msgtype in TYPES.items():
-        description = json.loads(find_interface_file(msgtype).with_suffix(".json").read_text())
-        assert hashes[topic] == description["type_hashes"][0]["hash_string"], topic
+        assert hashes[topic] == installed_hash(msgtype), topic
     assert "Traceback" not in recorder.output()
 
 
@@ -441,3 +461,143 @@ def test_leftover_finder_finds_a_runs_processes(tmp_path):
     finally:
         if child.poll() is None:
             child.kill()
+
+
+# -- two decoders, and a killed recorder -------------------------------------------------------
+
+
+def decode_with_mcap_ros2(path: Path) -> dict[str, int]:
+    """Every message decoded by Foxglove's mcap-ros2-support (its own CDR and msg parser)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    counts: dict[str, int] = {}
+    with path.open("rb") as handle:
+        reader = make_reader(handle, decoder_factories=[DecoderFactory()])
+        for _schema, channel, _message, decoded in reader.iter_decoded_messages():
+            assert decoded is not None
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return counts
+
+
+def decode_with_rosbags(bag: Path) -> dict[str, int]:
+    from rosbags.highlevel import AnyReader
+
+    counts: dict[str, int] = {}
+    with AnyReader([bag]) as reader:
+        for connection, _stamp, raw in reader.messages():
+            reader.deserialize(raw, connection.msgtype)
+            counts[connection.topic] = counts.get(connection.topic, 0) + 1
+    return counts
+
+
+def metadata_counts(bag: Path) -> dict[str, int]:
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    counts = {t["topic_metadata"]["name"]: t["message_count"]
+              for t in meta["topics_with_message_count"]}
+    assert sum(counts.values()) == meta["message_count"]
+    return {t: n for t, n in counts.items() if n}
+
+
+def lockstep_run(ros_env, tmp_path: Path, bag: Path, duration: float = 2.0, extra=()):
+    work = tmp_path / "work"
+    try:
+        run = subprocess_run([*flexarm_argv(), "run", "--case", "fig8", "--dt", "0.004",
+                              "--mode", "lockstep", "--duration", f"{duration:g}",
+                              "--record", str(bag), "--work-dir", str(work), "--json", *extra],
+                             ros_env, timeout=180)
+    finally:
+        stop_leftovers(work)
+    assert run.returncode == 0, run.stderr[-3000:]
+    return json.loads(run.stdout)
+
+
+@pytest.mark.integration
+def test_lockstep_bag_decodes_with_two_decoders(tmp_path, ros_env):
+    """A lockstep run's bag: every message decodes with mcap-ros2-support and with rosbags, the
+    counts equal metadata.yaml, and the standard topics (mirrors included) are in it."""
+    pytest.importorskip("mcap_ros2")
+    bag = tmp_path / "bag"
+    result = lockstep_run(ros_env, tmp_path, bag)
+    expected = metadata_counts(bag)
+    assert decode_with_mcap_ros2(bag / "bag.mcap") == expected
+    assert decode_with_rosbags(bag) == expected
+    for topic in ("/tip_measurement", "/joint_command", "/plant_state", "/observer_state",
+                  "/joint_states", "/tip_point", "/arm_markers"):
+        assert expected.get(topic, 0) > 0, (topic, expected)
+    assert expected["/tip_measurement"] == result["nodes"]["plant"]["measurements"]
+    check_mcap(bag / "bag.mcap", {})
+
+
+@pytest.mark.integration
+def test_analyze_reindexes_a_killed_recorders_bag(tmp_path, ros_env, spawn):
+    """A second recorder on a lockstep run, killed with SIGKILL after the run: no metadata.yaml.
+    ``flexarm analyze`` rebuilds it, and the result equals the analysis of the run's own bag."""
+    killed = tmp_path / "killed"
+    recorder, ready, _report = start_recorder(spawn, killed, "--topics", *TOPICS, "/rosout")
+    wait_for(lambda: ready.is_file(), 30, "the recorder", recorder)
+    own = tmp_path / "own"
+    lockstep_run(ros_env, tmp_path, own, extra=("--domain-id", ros_env["ROS_DOMAIN_ID"]))
+    time.sleep(2.5)  # past the recorder's next chunk flush (every second)
+    recorder.proc.send_signal(signal.SIGKILL)
+    recorder.wait(timeout=10)
+    assert not (killed / "metadata.yaml").exists()
+    assert (killed / "killed.mcap").is_file()
+
+    def analyze(bag: Path) -> dict:
+        run = subprocess_run([*flexarm_argv(), "analyze", str(bag), "--case", "fig8", "--json"],
+                             ros_env, timeout=120)
+        assert run.returncode == 0, run.stderr[-3000:]
+        return json.loads(run.stdout)
+
+    recovered = analyze(killed)
+    assert (killed / "metadata.yaml").is_file()
+    reference = analyze(own)
+    counts = metadata_counts(killed)
+    own_counts = metadata_counts(own)
+    # the per-sample topics of a lockstep run are the same in both bags (plant_state also goes
+    # out at a wall-clock rate while the plant waits or holds: its count depends on timing)
+    for topic in ("/tip_measurement", "/joint_command", "/observer_state"):
+        assert counts[topic] == own_counts[topic], topic
+    states = sorted(bag_sequences(killed)["/plant_state"])
+    assert states == list(range(states[0], states[0] + len(states)))
+    assert decode_with_mcap_ros2(killed / "killed.mcap") == counts
+    for key in ("final_state", "settling_time_s", "converged"):
+        if key in reference:
+            assert recovered[key] == reference[key], key
+
+
+def test_reindex_stops_at_a_cut_off_record(tmp_path):
+    """A file cut in the middle of a chunk: what precedes the cut is recovered, in order."""
+    from flexarm_bringup.bag_types import make_typestore, message_definition
+    from flexarm_bringup.recording import McapBagWriter, reindex
+
+    typestore = make_typestore()
+    msgtype = TYPES["/tip_measurement"]
+    msgdef, digest = message_definition(typestore, msgtype)
+    types = typestore.types
+    bag = tmp_path / "bag"
+    writer = McapBagWriter(bag)
+    writer.set_custom_data("case", "fig8")
+    writer.open()
+    connection = writer.add_connection("/tip_measurement", msgtype, msgdef=msgdef, rihs01=digest)
+    for i in range(3000):
+        msg = types[msgtype](
+            header=types["std_msgs/msg/Header"](
+                stamp=types["builtin_interfaces/msg/Time"](sec=1, nanosec=i), frame_id="world"),
+            sequence=i, tip_position=types["geometry_msgs/msg/Point"](x=1.0, y=0.0, z=0.5))
+        writer.write(connection, 10**9 + i * 10**6, typestore.serialize_cdr(msg, msgtype))
+        if i % 1000 == 999:
+            writer.flush()  # three complete chunks
+    writer.write(connection, 10**9 + 3000 * 10**6, b"\0" * 64)
+    writer._stream.flush()
+    data = (bag / "bag.mcap").read_bytes()
+    (bag / "bag.mcap").write_bytes(data[:-7])  # the writer died in the middle of a record
+    result = reindex(bag)
+    assert result["topics"] == {"/tip_measurement": 3000}
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["custom_data"]["case"] == "fig8"
+    assert meta["ros_distro"] == EXPECTED_DISTRO
+    assert sorted(bag_sequences(bag)["/tip_measurement"]) == list(range(3000))
+    check_mcap_file = decode_with_mcap_ros2(bag / "bag.mcap")
+    assert check_mcap_file == {"/tip_measurement": 3000}
