@@ -26,6 +26,7 @@ setup(
         'console_scripts': [
             'flexarm = flexarm_bringup.cli:main',
             'recorder = flexarm_bringup.recorder:main',
+            'foxglove_bridge = flexarm_bringup.foxglove_bridge:main',
         ],
     },
 )

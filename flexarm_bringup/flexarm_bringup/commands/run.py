@@ -47,6 +47,9 @@ def register(subparsers) -> None:
     p.add_argument("--work-dir", metavar="DIR",
                    help="where the node logs go (default: a new temp dir)")
     p.add_argument("--timeout", type=float, default=None, help="wall-clock limit of the run (s)")
+    p.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                   help="serve the run live to the Foxglove app on ws://127.0.0.1:PORT "
+                        "(default 8765; the foxglove_bridge node beside the graph)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_run)
 
@@ -126,7 +129,13 @@ def cmd_run(args) -> int:
             raise ValueError(f"--actuation-delay must be in 0..1 s, got {args.actuation_delay}")
         config.actuation_delay = args.actuation_delay
 
+    bridge = []
+
     def on_domain(domain: int, picked: bool) -> None:
+        if args.foxglove is not None:
+            from ..foxglove_bridge import start_beside_run
+
+            bridge.append(start_beside_run(args.foxglove, domain, args.work_dir))
         if picked:
             print(f"flexarm run: ROS_DOMAIN_ID={domain} (picked; run "
                   f"'export ROS_DOMAIN_ID={domain}' in another shell to reach the nodes, "
@@ -147,6 +156,10 @@ def cmd_run(args) -> int:
     finally:
         if progress:
             progress.close()
+        for proc in bridge:
+            from ..foxglove_bridge import stop_bridge_process
+
+            stop_bridge_process(proc)
     summary = dict(result.summary)
     if args.plot:
         from ..graph import plot_run
