@@ -107,13 +107,19 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_stability(args) -> int:
+    from flexarm_observer.lti import cross_check, design_for
     from flexarm_observer.stability import stability_report
 
+    design = design_for(args.case)
     report = stability_report(args.case, _dt_range(args.dt_range), variant=args.variant,
-                              damping=args.damping)
+                              damping=args.damping, design=design)
     if args.plot:
         report.plot(args.plot)
     record = report.to_dict()
+    # the same spectral radius through python-control (control.c2d), against the exact one
+    check = cross_check(design, report.dts, args.variant, args.damping)
+    record["python_control_max_difference"] = check["max_difference"]
+    record["python_control"] = check
     if args.json:
         print_json(record)
         return 0
