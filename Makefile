@@ -1,5 +1,6 @@
 # flexarm: bare-machine workflow (no ROS 2 distribution needed).
 #   make setup  - .venv from requirements.txt, CMake path fix, colcon build into install/
+#                 (quiet: a line per step with its duration; full output in log/setup-*.log)
 #   make test   - ruff + pytest (through env.sh)
 #   make run    - the demo
 #   make clean  - remove build/ install/ log/ and caches (keeps .venv); make distclean also .venv
@@ -36,31 +37,60 @@ IN_ENV := cd $(ROOT) && source ./env.sh &&
 
 .PHONY: setup venv build test lint run clean distclean
 
+# Set-up is quiet: one line per step with its duration; the full output of every step goes
+# to $(SETUP_LOG) (shown, its tail, when a step fails).
+SETUP_LOG := $(ROOT)/log/setup-$(shell date +%Y%m%d-%H%M%S).log
+SETUP_LOG_SHOWN := $(patsubst $(ROOT)/%,%,$(SETUP_LOG))
+
+# $(call step,WHAT,COMMAND): run COMMAND with its output appended to the log, print WHAT and
+# how long it took (or FAILED and the log's last lines).
+define step
+	@mkdir -p $(dir $(SETUP_LOG)); \
+	printf '%s\n' "=== $(1)" >>"$(SETUP_LOG)"; \
+	printf '  %-44s' "$(1)"; t0=$$(date +%s%N); \
+	if ( $(2) ) >>"$(SETUP_LOG)" 2>&1; then \
+	  ms=$$(( ($$(date +%s%N) - t0) / 1000000 )); \
+	  printf '%4d.%01d s\n' $$((ms / 1000)) $$((ms % 1000 / 100)); \
+	else rc=$$?; echo "FAILED (exit $$rc); the end of $(SETUP_LOG_SHOWN):"; \
+	  tail -n 40 "$(SETUP_LOG)"; exit $$rc; fi
+endef
+
 setup: $(BUILD_STAMP)
+	@echo "flexarm setup: ready (full output: $(SETUP_LOG_SHOWN)); next: source env.sh"
 
 venv: $(VENV_STAMP)
 
 build: $(BUILD_STAMP)
 
 $(VENV_STAMP): $(ROOT)/requirements.txt $(ROOT)/tools/fix_wheel_cmake_paths.py
-	test -x $(VPY) || $(PYTHON) -m venv $(VENV)
-	$(VPY) -m pip install --require-virtualenv -q -r $(ROOT)/requirements.txt 2>&1 \
-	  | { grep -v "$(PIP_NOISE)" || true; }
-	$(VPY) $(ROOT)/tools/fix_wheel_cmake_paths.py $(VENV)
-	touch $(VENV)/COLCON_IGNORE
-	touch $@
+	@echo "flexarm setup: Python environment .venv (log: $(SETUP_LOG_SHOWN))"
+	$(call step,python venv,test -x $(VPY) || $(PYTHON) -m venv $(VENV))
+	$(call step,pip install -r requirements.txt,$(VPY) -m pip install --require-virtualenv \
+	  -q -r $(ROOT)/requirements.txt 2>&1 | { grep -v "$(PIP_NOISE)" || true; })
+	$(call step,repair the wheels' CMake paths,$(VPY) $(ROOT)/tools/fix_wheel_cmake_paths.py $(VENV))
+	@touch $(VENV)/COLCON_IGNORE
+	@touch $@
 
-# The build sees only the venv as underlay (pitfall 3), whatever the calling shell has sourced.
+# The build sees only the venv as underlay, whatever the calling shell has sourced. The venv is
+# no colcon prefix (no local_setup.*): colcon's ament prefix-path extension, which would warn
+# about that, is blocked; CMake finds the wheels through CMAKE_PREFIX_PATH / AMENT_PREFIX_PATH.
+# Byte-compiling stays on for the build (PYTHONDONTWRITEBYTECODE would make setuptools warn).
 $(BUILD_STAMP): $(VENV_STAMP) $(addprefix $(ROOT)/,$(PKG_FILES))
-	cd $(ROOT) && unset PYTHONPATH COLCON_PREFIX_PATH && \
+	@echo "flexarm setup: colcon build of $(words $(PACKAGES)) packages into install/ (log: $(SETUP_LOG_SHOWN))"
+	$(call step,colcon build,cd $(ROOT) && unset PYTHONPATH COLCON_PREFIX_PATH \
+	    PYTHONDONTWRITEBYTECODE && \
 	  export VIRTUAL_ENV=$(VENV) PATH=$(VENV)/bin:$$PATH \
-	    AMENT_PREFIX_PATH=$(VENV) CMAKE_PREFIX_PATH=$(VENV) && \
+	    AMENT_PREFIX_PATH=$(VENV) CMAKE_PREFIX_PATH=$(VENV) \
+	    COLCON_EXTENSION_BLOCKLIST=colcon_core.prefix_path.ament && \
 	  $(VENV)/bin/colcon --log-base log build \
 	    --base-paths $(PACKAGES) \
 	    --build-base build --install-base install \
 	    --event-handlers console_cohesion+ \
-	    --cmake-args -DPython3_EXECUTABLE=$(VPY) -DBUILD_TESTING=OFF
-	touch $@
+	    --cmake-args -DPython3_EXECUTABLE=$(VPY) -DBUILD_TESTING=OFF)
+	@if grep -n -i -E "warning|stderr output" "$(SETUP_LOG)" >/dev/null; then \
+	  echo "  warnings in the build (see $(SETUP_LOG_SHOWN)):"; \
+	  grep -i -E "warning|stderr output" "$(SETUP_LOG)" | sed 's/^/    /' | head -n 10; fi
+	@touch $@
 
 lint: setup
 	$(IN_ENV) ruff check .

@@ -1,0 +1,189 @@
+"""An Eclipse Cyclone DDS participant that reads the graph's tip measurements (another vendor).
+
+Subscribes to ``rt/tip_measurement`` (the DDS topic of the ROS 2 topic ``/tip_measurement``)
+with IDL types equivalent to ``flexarm_interfaces/msg/TipMeasurement``, declared here in
+Python (``cyclonedds.idl``) under the names rosidl gives them on the wire
+(``<pkg>::msg::dds_::<Type>_``). Loopback only: the configuration (``--config``, written by the
+test into ``CYCLONEDDS_URI``) names the loopback interface, no multicast, and a peer list.
+
+Writes ``{"ready": bool, "matched": n, "sequences": [...], "received": n}`` to ``--out``
+(rewritten every ``--progress-every`` samples and at the end); stops on SIGINT/SIGTERM or
+after ``--lifetime`` s.
+
+    CYCLONEDDS_URI=file://cyclone.xml python tests/_cyclone_peer.py --domain 93 --out seen.json
+"""
+
+
+import argparse
+import json
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+
+def loopback_config(participant_index: str = "none", max_auto_index: int = 9,
+                    spdp_interval: str = "0.5s") -> str:
+    """A Cyclone DDS configuration that stays on 127.0.0.1 (unicast, peer list).
+
+    With ``ParticipantIndex`` none the participant listens on an ephemeral port that the Fast
+    DDS participants cannot guess: they learn it from its SPDP announcements, which go to the
+    well-known ports of participant indices 0..``max_auto_index`` on 127.0.0.1 every
+    ``spdp_interval`` (Cyclone's default, 30 s, would leave a graph started after this
+    participant undiscovered for up to 30 s)."""
+    return f"""<?xml version="1.0" encoding="UTF-8" ?>
+<CycloneDDS xmlns="https://cdds.io/config">
+  <Domain id="any">
+    <General>
+      <Interfaces><NetworkInterface address="127.0.0.1"/></Interfaces>
+      <AllowMulticast>false</AllowMulticast>
+    </General>
+    <Discovery>
+      <ParticipantIndex>{participant_index}</ParticipantIndex>
+      <MaxAutoParticipantIndex>{max_auto_index}</MaxAutoParticipantIndex>
+      <Peers><Peer address="127.0.0.1"/></Peers>
+      <SPDPInterval>{spdp_interval}</SPDPInterval>
+    </Discovery>
+  </Domain>
+</CycloneDDS>
+"""
+
+
+from cyclonedds.idl import IdlStruct  # noqa: E402 - after the docstring helpers above
+from cyclonedds.idl.types import float64, int32, sequence, uint8, uint32, uint64  # noqa: E402
+
+
+@dataclass
+class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
+    sec: int32
+    nanosec: uint32
+
+
+@dataclass
+class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
+    stamp: Time
+    frame_id: str
+
+
+@dataclass
+class Point(IdlStruct, typename="geometry_msgs::msg::dds_::Point_"):
+    x: float64
+    y: float64
+    z: float64
+
+
+@dataclass
+class PlantState(IdlStruct, typename="flexarm_interfaces::msg::dds_::PlantState_"):
+    header: Header
+    sequence: uint64
+    session: uint64
+    time: float64
+    theta: float64
+    theta_dot: float64
+    phi: float64
+    phi_dot: float64
+    slide: float64
+    u_y: sequence[float64]
+    u_y_dot: sequence[float64]
+    u_z: sequence[float64]
+    u_z_dot: sequence[float64]
+    theta_tip: float64
+    phi_tip: float64
+    torque_theta: float64
+    torque_phi: float64
+    tip_position: Point
+    command_sequence: uint64
+    command_stamp: Time
+    command_received: Time
+    status: uint8
+    reason: str
+
+
+@dataclass
+class TipMeasurement(IdlStruct, typename="flexarm_interfaces::msg::dds_::TipMeasurement_"):
+    header: Header
+    sequence: uint64
+    tip_position: Point
+
+
+def _write(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data))
+    tmp.replace(path)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--domain", type=int, required=True)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--topic", default="rt/tip_measurement")
+    parser.add_argument("--lifetime", type=float, default=120.0)
+    parser.add_argument("--progress-every", type=int, default=200)
+    parser.add_argument("--settle", type=float, default=1.0,
+                        help="s between the tip reader's match and the plant_state reader")
+    args = parser.parse_args()
+
+    from cyclonedds.core import Policy, Qos
+    from cyclonedds.domain import DomainParticipant
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+    from cyclonedds.util import duration
+
+    stop = {"flag": False}
+
+    def _on_signal(signum, frame):  # noqa: ARG001
+        stop["flag"] = True
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+
+    tip_type = TipMeasurement
+    participant = DomainParticipant(args.domain)
+    topic = Topic(participant, args.topic, tip_type)
+    # the graph's lockstep control QoS: reliable, volatile; keep every sample here
+    qos = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepAll,
+              Policy.Durability.Volatile)
+    reader = DataReader(participant, topic, qos=qos)
+    # a plant_state reader --settle s after the tip reader has matched the plant's writer: the
+    # plant can be told to wait for it (min_state_subscribers), so that the first measurement
+    # finds this participant matched. (This side sees only its own match; the writer's side
+    # matches when Fast DDS has processed this reader's announcement and resolved its type,
+    # which can come some 100 ms later: hence the settling time.)
+    state_topic = Topic(participant, "rt/plant_state", PlantState)
+    state_reader = None
+    matched_at = None
+    states = 0
+    sequences: list[int] = []
+    last_position = None
+    start = time.monotonic()
+    _write(args.out, {"ready": True, "matched": 0, "received": 0, "sequences": []})
+    while not stop["flag"] and time.monotonic() - start < args.lifetime:
+        samples = reader.take(N=1000)
+        samples = [x for x in samples if x.sample_info.valid_data]  # not the writers' unregister
+        for sample in samples:
+            sequences.append(int(sample.sequence))
+            last_position = [sample.tip_position.x, sample.tip_position.y,
+                             sample.tip_position.z]
+        if samples and len(sequences) % args.progress_every < len(samples):
+            matched = reader.get_subscription_matched_status().current_count
+            _write(args.out, {"ready": True, "matched": matched, "received": len(sequences),
+                              "sequences": sequences, "last_position": last_position})
+        if state_reader is None:
+            if matched_at is None and reader.get_subscription_matched_status().current_count:
+                matched_at = time.monotonic()
+            if matched_at is not None and time.monotonic() - matched_at >= args.settle:
+                state_reader = DataReader(participant, state_topic, qos=qos)
+        else:
+            states += sum(1 for x in state_reader.take(N=1000) if x.sample_info.valid_data)
+        if not samples:
+            time.sleep(0.002)
+    matched = reader.get_subscription_matched_status().current_count
+    _write(args.out, {"ready": True, "matched": matched, "received": len(sequences),
+                      "sequences": sequences, "last_position": last_position,
+                      "plant_states": states, "done": True})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+"""Another DDS vendor on the graph: an Eclipse Cyclone DDS participant reads the tip topic.
+
+The participant (tests/_cyclone_peer.py, the ``cyclonedds`` package) declares IDL types
+equivalent to our messages and subscribes ``rt/tip_measurement`` (and ``rt/plant_state``) on
+the test's domain, loopback only: unicast on 127.0.0.1, no multicast, ``ParticipantIndex
+none`` and a peer list. The plant waits for its plant_state reader (``min_state_subscribers``
+2: the runner's Monitor and it), so it is matched before the first measurement. It must
+receive every measurement of a lockstep run, and the run must converge and equal its offline
+twin (the other vendor on the domain changes nothing in the loop).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("cyclonedds")
+
+TESTS = Path(__file__).resolve().parents[1]
+PEER = TESTS / "_cyclone_peer.py"
+
+
+def flexarm_argv() -> list[str]:
+    path = shutil.which("flexarm")
+    return [path] if path else [sys.executable, "-m", "flexarm_bringup.cli"]
+
+
+def read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(300)
+def test_cyclone_participant_receives_every_tip_measurement(spawn, ros_env, tmp_path):
+    from _cyclone_peer import loopback_config
+    from flexarm_observer.simulation import simulate
+
+    config = tmp_path / "cyclonedds.xml"
+    config.write_text(loopback_config(participant_index="none"))
+    env = dict(ros_env, CYCLONEDDS_URI=config.as_uri())
+    seen = tmp_path / "cyclone.json"
+    peer = spawn([str(PEER), "--domain", ros_env["ROS_DOMAIN_ID"], "--out", str(seen),
+                  "--lifetime", "240"], env=env, name="cyclone")
+    deadline = time.monotonic() + 30
+    while not (read_json(seen) or {}).get("ready"):
+        assert peer.poll() is None, peer.output()
+        assert time.monotonic() < deadline, "the Cyclone participant did not start"
+        time.sleep(0.05)
+
+    dt, duration = 0.004, 8.0
+    run = subprocess.run(
+        [*flexarm_argv(), "run", "--case", "fig8", "--dt", str(dt), "--mode", "lockstep",
+         "--duration", str(duration), "--work-dir", str(tmp_path / "work"), "--json",
+         "--param", "plant.min_state_subscribers=2"],
+        env=ros_env, capture_output=True, text=True, timeout=240)
+    assert run.returncode == 0, run.stderr[-3000:]
+    result = json.loads(run.stdout)
+    assert peer.stop() == 0, peer.output()
+    cyclone = read_json(seen)
+    assert cyclone and cyclone.get("done"), peer.output()
+
+    measurements = result["nodes"]["plant"]["measurements"]
+    assert measurements == result["samples"] == round(duration / dt), json.dumps(
+        {"measurements": measurements, "samples": result["samples"],
+         "plant": result["nodes"].get("plant"), "messages": result.get("messages")})
+    got = cyclone["sequences"]
+    print(f"\ncyclone received {len(got)} of {measurements} tip measurements "
+          f"(first {got[:1]}, last {got[-1:]}; plant resent "
+          f"{result['nodes']['plant'].get('resent_measurements')})")
+    # every sample, in order; a measurement the plant resent (lockstep: no command within
+    # command_timeout) is on the wire twice
+    resent = result["nodes"]["plant"].get("resent_measurements", 0)
+    assert sorted(set(got)) == list(range(measurements))
+    assert len(got) == measurements + resent
+    assert all(b >= a for a, b in zip(got, got[1:]))
+
+    # the loop it watched: converged, and equal to its offline twin
+    offline = simulate("fig8", sample_period=dt, duration=duration).summary_dict()
+    assert result["converged"] and offline["converged"] and not result["diverged"]
+    for key in ("theta", "phi", "theta_dot", "phi_dot"):
+        assert abs(result["final_state"][key] - offline["final_state"][key]) <= 1e-9, key
+    assert result["settling_time_s"] == pytest.approx(offline["settling_time_s"], abs=1e-9)
