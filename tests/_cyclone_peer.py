@@ -3,8 +3,11 @@
 Subscribes to ``rt/tip_measurement`` (the DDS topic of the ROS 2 topic ``/tip_measurement``)
 with IDL types equivalent to ``flexarm_interfaces/msg/TipMeasurement``, declared here in
 Python (``cyclonedds.idl``) under the names rosidl gives them on the wire
-(``<pkg>::msg::dds_::<Type>_``). Loopback only: the configuration (``--config``, written by the
-test into ``CYCLONEDDS_URI``) names the loopback interface, no multicast, and a peer list.
+(``<pkg>::msg::dds_::<Type>_``). Only types without sequences: for a type with a sequence
+(``PlantState``) the two vendors could not read each other's XTypes type objects here
+(Cyclone: "invalid type object", Fast DDS: "Inconsistent TypeObject") and the failing type
+look-ups disturbed the graph's own discovery. Loopback only: the configuration (written by
+the test into ``CYCLONEDDS_URI``) names the loopback interface, no multicast, and a peer list.
 
 Writes ``{"ready": bool, "matched": n, "sequences": [...], "received": n}`` to ``--out``
 (rewritten every ``--progress-every`` samples and at the end); stops on SIGINT/SIGTERM or
@@ -51,7 +54,7 @@ def loopback_config(participant_index: str = "none", max_auto_index: int = 9,
 
 
 from cyclonedds.idl import IdlStruct  # noqa: E402 - after the docstring helpers above
-from cyclonedds.idl.types import float64, int32, sequence, uint8, uint32, uint64  # noqa: E402
+from cyclonedds.idl.types import float64, int32, uint32, uint64  # noqa: E402
 
 
 @dataclass
@@ -74,33 +77,6 @@ class Point(IdlStruct, typename="geometry_msgs::msg::dds_::Point_"):
 
 
 @dataclass
-class PlantState(IdlStruct, typename="flexarm_interfaces::msg::dds_::PlantState_"):
-    header: Header
-    sequence: uint64
-    session: uint64
-    time: float64
-    theta: float64
-    theta_dot: float64
-    phi: float64
-    phi_dot: float64
-    slide: float64
-    u_y: sequence[float64]
-    u_y_dot: sequence[float64]
-    u_z: sequence[float64]
-    u_z_dot: sequence[float64]
-    theta_tip: float64
-    phi_tip: float64
-    torque_theta: float64
-    torque_phi: float64
-    tip_position: Point
-    command_sequence: uint64
-    command_stamp: Time
-    command_received: Time
-    status: uint8
-    reason: str
-
-
-@dataclass
 class TipMeasurement(IdlStruct, typename="flexarm_interfaces::msg::dds_::TipMeasurement_"):
     header: Header
     sequence: uint64
@@ -120,8 +96,6 @@ def main() -> int:
     parser.add_argument("--topic", default="rt/tip_measurement")
     parser.add_argument("--lifetime", type=float, default=120.0)
     parser.add_argument("--progress-every", type=int, default=200)
-    parser.add_argument("--settle", type=float, default=1.0,
-                        help="s between the tip reader's match and the plant_state reader")
     args = parser.parse_args()
 
     from cyclonedds.core import Policy, Qos
@@ -145,15 +119,6 @@ def main() -> int:
     qos = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepAll,
               Policy.Durability.Volatile)
     reader = DataReader(participant, topic, qos=qos)
-    # a plant_state reader --settle s after the tip reader has matched the plant's writer: the
-    # plant can be told to wait for it (min_state_subscribers), so that the first measurement
-    # finds this participant matched. (This side sees only its own match; the writer's side
-    # matches when Fast DDS has processed this reader's announcement and resolved its type,
-    # which can come some 100 ms later: hence the settling time.)
-    state_topic = Topic(participant, "rt/plant_state", PlantState)
-    state_reader = None
-    matched_at = None
-    states = 0
     sequences: list[int] = []
     last_position = None
     start = time.monotonic()
@@ -169,19 +134,11 @@ def main() -> int:
             matched = reader.get_subscription_matched_status().current_count
             _write(args.out, {"ready": True, "matched": matched, "received": len(sequences),
                               "sequences": sequences, "last_position": last_position})
-        if state_reader is None:
-            if matched_at is None and reader.get_subscription_matched_status().current_count:
-                matched_at = time.monotonic()
-            if matched_at is not None and time.monotonic() - matched_at >= args.settle:
-                state_reader = DataReader(participant, state_topic, qos=qos)
-        else:
-            states += sum(1 for x in state_reader.take(N=1000) if x.sample_info.valid_data)
         if not samples:
             time.sleep(0.002)
     matched = reader.get_subscription_matched_status().current_count
     _write(args.out, {"ready": True, "matched": matched, "received": len(sequences),
-                      "sequences": sequences, "last_position": last_position,
-                      "plant_states": states, "done": True})
+                      "sequences": sequences, "last_position": last_position, "done": True})
     return 0
 
 
