@@ -534,10 +534,16 @@ def test_analyze_reindexes_a_killed_recorders_bag(tmp_path, ros_env, spawn):
     """A second recorder on a lockstep run, killed with SIGKILL after the run: no metadata.yaml.
     ``flexarm analyze`` rebuilds it, and the result equals the analysis of the run's own bag."""
     killed = tmp_path / "killed"
-    recorder, ready, _report = start_recorder(spawn, killed, "--topics", *TOPICS, "/rosout")
-    wait_for(lambda: ready.is_file(), 30, "the recorder", recorder)
+    # subscribed at once (known types, reliable as the lockstep publishers), tip first; the
+    # plant waits for this recorder's plant_state reader too (min_state_subscribers 3: the
+    # runner's Monitor, the run's recorder, this one), announced after its tip reader
+    recorder, ready, _report = start_recorder(
+        spawn, killed, "--topics", *TOPICS, "--qos", *(f"{t}=reliable" for t in TOPICS))
+    wait_for(lambda: (read_json(ready) or {}).get("subscribed") == list(TOPICS), 30,
+             "the recorder's subscriptions", recorder)
     own = tmp_path / "own"
-    lockstep_run(ros_env, tmp_path, own, extra=("--domain-id", ros_env["ROS_DOMAIN_ID"]))
+    lockstep_run(ros_env, tmp_path, own, extra=("--domain-id", ros_env["ROS_DOMAIN_ID"],
+                                                "--param", "plant.min_state_subscribers=3"))
     time.sleep(2.5)  # past the recorder's next chunk flush (every second)
     recorder.proc.send_signal(signal.SIGKILL)
     recorder.wait(timeout=10)
