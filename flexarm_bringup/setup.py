@@ -28,6 +28,7 @@ setup(
             'flexarm = flexarm_bringup.cli:main',
             'recorder = flexarm_bringup.recorder:main',
             'link = flexarm_bringup.link:main',
+            'foxglove_bridge = flexarm_bringup.foxglove_bridge:main',
         ],
     },
 )

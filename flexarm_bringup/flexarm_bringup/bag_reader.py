@@ -224,26 +224,17 @@ class _Collector:
         return series
 
 
-def _unfinished_mcap(path: Path) -> Path | None:
-    """The one ``.mcap`` of a bag directory without ``metadata.yaml`` (a recording not closed)."""
-    if not path.is_dir() or (path / "metadata.yaml").is_file():
-        return None
-    files = sorted(p for p in path.iterdir() if p.suffix == ".mcap")
-    return files[0] if len(files) == 1 else None
-
-
 def read_bag(path: str | os.PathLike[str]) -> BagSeries:
     """Open and decode a bag; see the module docstring. Raises :class:`BagError`.
 
     A bag directory without ``metadata.yaml`` whose storage is one MCAP file (what a killed
-    recorder leaves) is recovered: :func:`recover_mcap` reads its messages up to the last
-    complete record, and :attr:`BagSeries.recovered` says so.
+    recorder leaves) is reindexed first (:func:`~.recording.reindex`, the equivalent of
+    ``ros2 bag reindex``: its messages up to the last complete record), and
+    :attr:`BagSeries.recovered` says so.
     """
     from rosbags.highlevel import AnyReader
 
-    unfinished = _unfinished_mcap(Path(path))
-    if unfinished is not None:
-        return recover_mcap(unfinished)
+    recovered = _reindex_unfinished(Path(path))
     bag = _resolve_path(path)
     try:
         typestore = make_typestore()
@@ -280,57 +271,26 @@ def read_bag(path: str | os.PathLike[str]) -> BagSeries:
             reader.close()
         except Exception:  # noqa: BLE001
             pass
-    return collector.series(bag, storage=storage, duration_ns=duration_ns, start_ns=start_ns,
-                            messages=dict(sorted(counts.items())), topic_types=topic_types,
-                            custom_data=custom)
-
-
-def recover_mcap(path: Path) -> BagSeries:
-    """The messages of an MCAP file that was never closed, up to its last complete record.
-
-    The file is read as a stream (no summary, no index needed); a record cut short by the
-    end of the file ends the reading. Message types come from the file's schemas and are
-    decoded with the bag's typestore (:func:`~.bag_types.make_typestore`).
-    """
-    from mcap.reader import NonSeekingReader
-
-    try:
-        typestore = make_typestore()
-    except Exception as error:  # noqa: BLE001
-        raise BagError(f"cannot load the message definitions: {_one_line(error)}") from None
-    raw: list[tuple[str, str, int, bytes]] = []
-    stopped = None
-    with open(path, "rb") as stream:
-        try:
-            for schema, channel, message in NonSeekingReader(stream).iter_messages():
-                msgtype = schema.name if schema is not None else ""
-                raw.append((channel.topic, msgtype, int(message.log_time), message.data))
-        except Exception as error:  # noqa: BLE001 - the cut-off end of an unfinished file
-            stopped = _one_line(error)
-    if not raw:
-        raise BagError(f"{path.parent}: no metadata.yaml and no complete message in "
-                       f"{path.name} (recording cut off before its first message?)")
-    topic_types = {topic: msgtype for topic, msgtype, _, _ in raw}
-    counts: dict[str, int] = {}
-    for topic, _, _, _ in raw:
-        counts[topic] = counts.get(topic, 0) + 1
-    wanted = set(_choose_topics(topic_types, counts).values())
-    collector = _Collector()
-    try:
-        for topic, msgtype, recv_ns, data in raw:
-            if topic in wanted:
-                collector.add(msgtype, topic, recv_ns, typestore.deserialize_cdr(data, msgtype))
-    except Exception as error:  # noqa: BLE001 - bad CDR
-        raise BagError(f"{path}: cannot decode the recovered messages: "
-                       f"{_one_line(error)}") from None
-    times = [recv for _, _, recv, _ in raw]
-    series = collector.series(path.parent, storage="mcap", duration_ns=max(times) - min(times),
-                              start_ns=min(times), messages=dict(sorted(counts.items())),
-                              topic_types=topic_types, custom_data={})
-    series.recovered = (f"no metadata.yaml: read {len(raw)} messages of {path.name} as a "
-                        f"stream" + (f" (it ends in an unfinished record: {stopped})"
-                                     if stopped else ""))
+    series = collector.series(bag, storage=storage, duration_ns=duration_ns, start_ns=start_ns,
+                              messages=dict(sorted(counts.items())), topic_types=topic_types,
+                              custom_data=custom)
+    series.recovered = recovered
     return series
+
+
+def _reindex_unfinished(path: Path) -> str | None:
+    """Reindex a bag directory that has MCAP storage but no ``metadata.yaml``; say what was done."""
+    if not path.is_dir() or (path / "metadata.yaml").is_file() or not any(path.glob("*.mcap")):
+        return None
+    from .recording import ReindexError, reindex
+
+    try:
+        done = reindex(path)
+    except ReindexError as error:
+        raise BagError(f"{path}: no metadata.yaml and cannot reindex: {_one_line(error)}") from None
+    cut = done.get("truncated_bytes", 0)
+    return (f"no metadata.yaml: reindexed {done['messages']} messages"
+            + (f" (an unfinished record of {cut} bytes at the end was dropped)" if cut else ""))
 
 
 def _storage_name(bag: Path, reader) -> str:

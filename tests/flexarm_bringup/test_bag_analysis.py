@@ -455,8 +455,8 @@ def test_bad_bags_give_a_clear_error(tmp_path):
 
 
 def test_a_killed_recording_is_recovered(tmp_path):
-    """What a SIGKILLed recorder leaves (no metadata.yaml) is read as a stream and gives the
-    good bag's result; a file cut inside its only chunk has nothing complete: a clear error."""
+    """What a SIGKILLed recorder leaves (no metadata.yaml) is reindexed and gives the good
+    bag's result; a file cut inside its only chunk has nothing complete: a clear error."""
     import shutil
 
     good = good_bag(tmp_path)
@@ -470,9 +470,13 @@ def test_a_killed_recording_is_recovered(tmp_path):
                 "missed_samples", "sample_period_changes"):
         assert got[key] == want[key], key
     assert got["messages"] == want["messages"]
-    _truncate(killed / "good-mcap.mcap", 0.6)
-    with pytest.raises(BagError, match="no complete message"):
-        analyze(killed, case="fig8")
+    assert (killed / "metadata.yaml").is_file()  # the bag is whole again
+    cut = tmp_path / "cut"
+    shutil.copytree(good, cut)
+    (cut / "metadata.yaml").unlink()
+    _truncate(cut / "good-mcap.mcap", 0.6)
+    with pytest.raises(BagError, match="cannot reindex"):
+        analyze(cut, case="fig8")
 
 
 def test_bag_without_flexarm_topics(tmp_path):

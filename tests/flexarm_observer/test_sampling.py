@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from flexarm_bringup.cases import load_case
 from flexarm_observer.controller import MAX_SAMPLE_PERIOD, ControllerDesign
 from flexarm_observer.sampling import (
     LockstepAnswers,
@@ -19,7 +20,6 @@ from flexarm_observer.sampling import (
     check_parameter_changes,
     implausible_tip,
 )
-from flexarm_bringup.cases import load_case
 
 MS = 1_000_000
 TIP = (6.0, 0.5, -1.5)
