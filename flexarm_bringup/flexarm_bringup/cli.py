@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "flexarm_bringup.commands.param",  # param get / set
     "flexarm_bringup.commands.analyze",  # analyze BAG
     "flexarm_bringup.commands.reproduce",  # reproduce (docs/reproduction.md)
+    "flexarm_bringup.commands.sweep",  # sweep (critical dt over a dt range)
 )
 
 

@@ -338,63 +338,22 @@ def find_critical_sample_period(
     variant: LoopVariant | str | None = None,
     criterion: str = "converged",
 ) -> NonlinearCritical:
-    """Critical ``dt`` of the nonlinear closed loop: scan ``grid``, bisect the first failure.
+    """Critical ``dt`` of the nonlinear closed loop (:func:`.boundary.find_boundary`).
 
     ``criterion``: ``'converged'`` (settles in the 0.1 degree band within ``duration``) or
-    ``'not_diverged'``. The result is the bisected boundary between the last good and the first
-    failing grid point (to ``tolerance`` s); the whole scan is returned (it may not be monotone).
+    ``'not_diverged'``. The grid is run together with the worst point of every unstable window
+    of the linear loop inside its range, and the first failure is bisected to ``tolerance`` s;
+    the whole scan is returned (it may not be monotone).
     """
-    from .simulation import _resolve, simulate
+    from .boundary import find_boundary
 
-    arm_case, params = _resolve(case, controller_params, damping, initial)
-    if variant is not None:
-        params = replace(params, variant=LoopVariant(variant))
-    design = ControllerDesign.from_case(arm_case, params)
-    runs = 0
-
-    def good(dt: float) -> tuple[bool, dict[str, Any]]:
-        nonlocal runs
-        runs += 1
-        r = simulate(
-            arm_case, params, sample_period=dt, duration=duration, design=design, unified=False
-        )
-        ok = r.converged if criterion == "converged" else not r.diverged
-        return ok, {
-            "dt_s": dt,
-            "converged": r.converged,
-            "diverged": r.diverged,
-            "settling_time_s": r.settling_time_s,
-            "switch_time_s": r.switch_time_s,
-        }
-
-    scan = []
-    last_ok, first_bad = None, None
-    for dt in sorted(grid):
-        ok, info = good(float(dt))
-        scan.append(info)
-        if ok and first_bad is None:
-            last_ok = float(dt)
-        elif not ok and first_bad is None:
-            first_bad = float(dt)
-    if first_bad is None:
-        return NonlinearCritical(
-            arm_case.name, params.variant.value, None, last_ok, None, scan, runs
-        )
-    if last_ok is None:
-        return NonlinearCritical(
-            arm_case.name, params.variant.value, first_bad, None, first_bad, scan, runs
-        )
-    lo, hi = last_ok, first_bad
-    while hi - lo > tolerance:
-        mid = 0.5 * (lo + hi)
-        ok, info = good(mid)
-        scan.append(info)
-        if ok:
-            lo = mid
-        else:
-            hi = mid
-    scan.sort(key=lambda x: x["dt_s"])
-    return NonlinearCritical(arm_case.name, params.variant.value, hi, lo, first_bad, scan, runs)
+    found = find_boundary(case, duration=duration,
+                          grid=grid, tolerance=tolerance, variant=variant, initial=initial,
+                          damping=damping, criterion=criterion,
+                          controller_params=controller_params)
+    lo, hi = found.bracket_s
+    return NonlinearCritical(found.case, found.variant, found.critical_sample_period_s, lo,
+                             found.first_failed_s, found.points, found.runs)
 
 
 __all__ = [
