@@ -459,11 +459,12 @@ def run_sweep(config: SweepConfig, executor=None, progress: ProgressBar | None =
         sigma = _growth_function(design, params.variant, None)
         linear_critical = found[0].start_s if found else None
 
+    own = None
     if c.mode == "offline":
         if executor is None:
             from .executors import LocalExecutor
 
-            executor = LocalExecutor(1)
+            executor = own = LocalExecutor(1)
         mapper, run = executor, run_repeated
 
         def make(dt: float):
@@ -494,10 +495,15 @@ def run_sweep(config: SweepConfig, executor=None, progress: ProgressBar | None =
                 progress.step(verdict)
         return mapper.map(fn, items, on_done=done)
 
-    critical, bracket, first_bad, points, _ = search_boundary(
-        make, run, grid=c.dts, windows=windows,
-        tolerance=c.tolerance if c.bisect else math.inf, map_fn=map_fn,
-        batch=getattr(mapper, "workers", 1), exhaustive=True, on_point=on_point, growth=sigma)
+    try:
+        critical, bracket, first_bad, points, _ = search_boundary(
+            make, run, grid=c.dts, windows=windows,
+            tolerance=c.tolerance if c.bisect else math.inf, map_fn=map_fn,
+            batch=getattr(mapper, "workers", 1), exhaustive=True, on_point=on_point,
+            growth=sigma)
+    finally:
+        if own is not None:
+            own.close()
     if not c.bisect and first_bad is not None:
         critical = first_bad
     return SweepResult(c, critical, bracket, first_bad, linear_critical,

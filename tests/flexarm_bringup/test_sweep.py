@@ -1,0 +1,168 @@
+"""``flexarm sweep`` (flexarm_bringup.sweep, .executors): offline, over DDS, local and on Dask."""
+
+from __future__ import annotations
+
+import io
+import json
+import subprocess
+import sys
+
+import pytest
+
+from flexarm_bringup.executors import DaskExecutor, LocalExecutor, make_executor
+from flexarm_bringup.sweep import (
+    DdsPoint,
+    ProgressBar,
+    SweepConfig,
+    aggregate,
+    parse_domain_ids,
+    parse_dt_range,
+    run_command,
+    run_sweep,
+)
+from flexarm_observer.simulation import simulate
+
+#: Three sample periods around Fig 10's critical dt (41.66 ms): converges, fails, converges.
+FIG10_POINTS = "0.0415:0.042:0.00025"
+
+
+def test_dt_range_and_domain_ids_parse():
+    assert parse_dt_range("0.001:0.002:0.0005") == [0.001, 0.0015, 0.002]
+    assert parse_dt_range("0.004:0.004:0.001") == [0.004]
+    for bad in ("0.002:0.001:0.001", "0:0.1:0.01", "1:2", "a:b:c"):
+        with pytest.raises(ValueError):
+            parse_dt_range(bad)
+    assert parse_domain_ids("75:78") == [75, 76, 77, 78]
+    assert parse_domain_ids("80") == [80]
+    assert parse_domain_ids("75,77") == [75, 77]
+    with pytest.raises(ValueError):
+        parse_domain_ids("100:110")
+
+
+def test_config_checks():
+    with pytest.raises(ValueError):
+        SweepConfig("fig8", [0.004], mode="bogus")
+    with pytest.raises(ValueError):
+        SweepConfig("fig8", [0.004], actuation="later")
+    with pytest.raises(ValueError):
+        SweepConfig("fig8", [0.004], mode="lockstep", actuation="on-arrival")
+    with pytest.raises(ValueError):
+        SweepConfig("fig8", [0.004], record=True)
+    assert SweepConfig("fig10", [0.04]).duration == 40.0
+
+
+def test_aggregate_counts_repeats():
+    runs = [{"converged": True, "diverged": False, "settling_time_s": 5.0, "latency_p50_s": 1e-3},
+            {"converged": False, "diverged": True, "settling_time_s": None,
+             "latency_p50_s": 3e-3},
+            {"converged": True, "diverged": False, "settling_time_s": 6.0, "latency_p50_s": 2e-3}]
+    rec = aggregate(0.004, runs)
+    assert rec["converged_fraction"] == pytest.approx(2 / 3) and rec["ok"]
+    assert rec["settling_time_s"] == pytest.approx(5.5)
+    assert rec["latency_p50_s"] == pytest.approx(2e-3)
+    assert rec["diverged"] and rec["repeats"] == 3
+    assert not aggregate(0.004, runs[1:2])["ok"]
+
+
+def test_dds_run_command_maps_the_options():
+    point = DdsPoint("fig8", 0.004, "realtime", 8.0, actuation="on-arrival", initial="undeformed")
+    argv = run_command(point, 77, None)
+    text = " ".join(argv)
+    assert "--actuation-delay 0" in text and "observer.loop_variant=standard" in text
+    assert "--domain-id 77" in text and "--mode realtime" in text and "--json" in text
+    assert "plant.initial_deflection=undeformed" in text
+    point = DdsPoint("fig8", 0.004, "realtime", 8.0, actuation="delay:0.004")
+    assert "--actuation-delay 0.004" in " ".join(run_command(point, 77, "/tmp/x"))
+    with pytest.raises(ValueError):
+        run_command(DdsPoint("fig8", 0.004, "realtime", 8.0, actuation="zoh"), 77, None)
+
+
+def test_progress_bar_shows_an_eta():
+    stream = io.StringIO()
+    bar = ProgressBar(stream)
+    bar.plan(4)
+    bar.step("a")
+    bar.step("b")
+    bar.close()
+    text = stream.getvalue()
+    assert "2/4 points" in text and "ETA" in text and "ETA ?" in text.split("\r")[1]
+    assert bar.eta_s() is not None and bar.eta_s() >= 0
+
+
+def _verdicts(result):
+    return {round(p["dt_s"], 9): p["converged"] for p in result.points}
+
+
+@pytest.mark.slow
+def test_offline_sweep_matches_direct_runs_and_bisects():
+    config = SweepConfig("fig10", parse_dt_range(FIG10_POINTS), tolerance=5e-5)
+    with LocalExecutor(2) as executor:
+        result = run_sweep(config, executor)
+    verdicts = _verdicts(result)
+    for dt in parse_dt_range(FIG10_POINTS):
+        assert verdicts[round(dt, 9)] == simulate("fig10", sample_period=dt,
+                                                  duration=40.0).converged
+    assert verdicts[0.0415] and not verdicts[0.04175] and verdicts[0.042]
+    lo, hi = result.bracket_s
+    assert lo < hi <= lo + 5e-5 and result.critical_sample_period_s == hi
+    assert 0.0415 <= lo and hi <= 0.04175
+    data = result.to_dict()
+    assert {"critical_sample_period_s", "bracket_s", "points"} <= set(data)
+    json.dumps(data)
+
+
+@pytest.mark.slow
+def test_dask_local_cluster_gives_the_local_results():
+    from dask.distributed import Client, LocalCluster
+
+    config = SweepConfig("fig10", parse_dt_range(FIG10_POINTS), bisect=False, windows=False)
+    with LocalExecutor(2) as executor:
+        local = run_sweep(config, executor)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        dask_executor = DaskExecutor(client)
+        assert dask_executor.workers == 2
+        remote = run_sweep(config, dask_executor)
+        # a scheduler address works the same way
+        with make_executor(scheduler=cluster.scheduler_address) as by_address:
+            assert isinstance(by_address, DaskExecutor)
+            assert by_address.map(abs, [-1, 2, -3]) == [1, 2, 3]
+    assert [p["dt_s"] for p in remote.points] == [p["dt_s"] for p in local.points]
+    for a, b in zip(local.points, remote.points, strict=True):
+        assert a["converged"] == b["converged"]
+        assert a["settling_time_s"] == b["settling_time_s"]  # deterministic: bit-identical
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_lockstep_sweep_gives_the_offline_verdicts(ros_env, tmp_path, monkeypatch):
+    for key in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+        monkeypatch.setenv(key, ros_env[key])
+    dts = parse_dt_range(FIG10_POINTS)
+    offline = run_sweep(SweepConfig("fig10", dts, bisect=False, windows=False))
+    lockstep = run_sweep(SweepConfig("fig10", dts, mode="lockstep", bisect=False, windows=False,
+                                     domain_ids=[int(ros_env["ROS_DOMAIN_ID"])]))
+    assert all(not r.get("error") for p in lockstep.points for r in p["runs"])
+    assert _verdicts(lockstep) == _verdicts(offline)
+    assert set(_verdicts(offline).values()) == {True, False}
+    for a, b in zip(offline.points, lockstep.points, strict=True):
+        if a["converged"]:
+            assert b["settling_time_s"] == pytest.approx(a["settling_time_s"], abs=1e-6)
+    assert lockstep.critical_sample_period_s == offline.critical_sample_period_s == 0.04175
+
+
+@pytest.mark.slow
+def test_cli_writes_json_table_and_png(tmp_path):
+    out = tmp_path / "sweep"
+    done = subprocess.run(
+        [sys.executable, "-m", "flexarm_bringup.cli", "sweep", "--case", "fig10",
+         "--dt-range", "0.0415:0.042:0.00025", "--no-bisect", "--jobs", "2", "--out", str(out),
+         "--json"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    data = json.loads(done.stdout)
+    assert data["critical_sample_period_s"] == pytest.approx(0.04175)
+    assert data["bracket_s"][1] == pytest.approx(0.04175)
+    assert len(data["points"]) >= 3
+    assert "ETA" in done.stderr
+    assert (out / "sweep.png").stat().st_size > 0
+    assert json.loads((out / "sweep.json").read_text())["points"] == data["points"]
