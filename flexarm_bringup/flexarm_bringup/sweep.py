@@ -108,6 +108,9 @@ class SweepConfig:
             _check_actuation(self.actuation)
             if self.mode == "lockstep" and self.actuation != "zoh":
                 raise ValueError("lockstep applies each command at its sample (zoh) only")
+            if self.mode == "offline" and self.actuation == "on-arrival":
+                raise ValueError("offline commands have no arrival time: give their latency "
+                                 "with flexarm jitter-map (or sweep --jitter-map)")
 
 
 def _check_actuation(text: str) -> None:

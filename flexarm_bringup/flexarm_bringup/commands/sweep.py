@@ -47,6 +47,9 @@ def register(subparsers) -> None:
                    help="write sweep.json, sweep.png (and the bags) here")
     p.add_argument("--jitter-map", action="store_true",
                    help="instead: the offline jitter map (see flexarm jitter-map --help)")
+    from .jitter import add_sweep_options
+
+    add_sweep_options(p.add_argument_group("jitter map (with --jitter-map)"))
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_sweep)
 
