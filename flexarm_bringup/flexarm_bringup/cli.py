@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "flexarm_bringup.commands.reproduce",  # reproduce (docs/reproduction.md)
     "flexarm_bringup.commands.sweep",  # sweep (critical dt over a dt range)
     "flexarm_bringup.commands.jitter",  # jitter-map (P(converged) over dt and jitter)
+    "flexarm_bringup.commands.replay",  # replay BAG (the offline twin of a run)
 )
 
 

@@ -281,7 +281,8 @@ class Graph:
                 "--storage", self.config.record_storage, "--ready-file", str(self.ready_file),
                 "--report", str(self.recorder_report_file), "--quiet",
                 "--meta", f"case={self.config.case}", f"mode={self.config.mode}",
-                f"sample_period={self.config.sample_period}"]
+                f"sample_period={self.config.sample_period}",
+                f"overrides={json.dumps(self.config.node_overrides())}"]
         if self.config.recorder_priority > 0:
             argv += ["--priority", str(self.config.recorder_priority)]
         self.processes["recorder"] = _spawn("recorder", argv, self.env, self.work_dir)
