@@ -426,6 +426,9 @@ class SweepResult:
         axes[2].grid(True, lw=0.3)
         if axes[2].get_legend_handles_labels()[0]:
             axes[2].legend(fontsize=8)
+        else:
+            axes[2].text(0.5, 0.5, "no loop timing (offline points)", ha="center",
+                         va="center", transform=axes[2].transAxes, color="0.5")
         c = self.config
         crit = self.critical_sample_period_s
         fig.suptitle(f"{c.case} sweep ({c.mode}, actuation {c.actuation or 'default'}): "
