@@ -10,7 +10,9 @@ Actuation models (what a command's delay after its sample is, per sample, in s):
 The latency ``L`` is ``base + jitter * X`` with ``X`` from a parametric distribution
 (:class:`flexarm_observer.boundary.DelaySampler`: uniform, exponential or a two-point
 ``bernoulli``), or drawn from a measured histogram (a bag's command latencies; then the map has
-one row). Each cell runs ``samples`` offline Monte-Carlo runs (seeds 0..samples-1) through the
+one row). Delays are rounded up to ``quantum`` (default 0.1 ms, as a plant applying
+commands on its integration grid; unrounded random piece lengths make the plant integrator
+build a new scheme per piece, about 15 times slower). Each cell runs ``samples`` offline Monte-Carlo runs (seeds 0..samples-1) through the
 executor (:mod:`.executors`) and reports the probability of converging; the boundary of a row
 is the first ``dt`` where that probability drops below one half. Beside it, the linear analysis
 (:mod:`flexarm_observer.jitter`): the critical ``dt`` of the loop with the row's *constant*
@@ -77,6 +79,7 @@ class JitterMapConfig:
     probability: float = 0.5
     latencies: tuple[float, ...] = ()  # a measured histogram instead of base + jitter * X
     samples: int = 8
+    quantum: float = 1e-4  # delays rounded up to this grid (s)
     duration: float | None = None
     variant: str | None = None
     initial: str | None = None
@@ -99,9 +102,10 @@ class JitterMapConfig:
             return None
         floor = float(model.partition(":")[2]) if model.startswith("delay:") else 0.0
         if self.latencies:
-            return DelaySampler("empirical", samples=tuple(self.latencies), floor=floor)
+            return DelaySampler("empirical", samples=tuple(self.latencies), floor=floor,
+                                quantum=self.quantum)
         return DelaySampler(self.distribution, base=self.base, jitter=jitter,
-                            probability=self.probability, floor=floor)
+                            probability=self.probability, floor=floor, quantum=self.quantum)
 
     def rows(self, model: str) -> list[float]:
         return [0.0] if model == "zoh" or self.latencies else list(self.jitters)
@@ -198,6 +202,7 @@ def run_jitter_map(config: JitterMapConfig, executor, progress=None) -> dict[str
         "distribution": "empirical" if config.latencies else config.distribution,
         "latency_base_s": config.base,
         "latency_histogram": (_histogram(config.latencies) if config.latencies else None),
+        "delay_quantum_s": config.quantum,
         "dts_s": list(config.dts), "jitters_s": list(config.jitters),
         "maps": maps, "linear_constant_delay": list(linear.values()),
         "runs": len(cells), "monte_carlo_wall_time_s": mc_wall,

@@ -154,7 +154,9 @@ class DelaySampler:
     exponential with mean 1), ``"bernoulli"`` (``X`` = 1 with probability ``probability``,
     else 0) or ``"empirical"`` (a delay drawn from ``samples``, e.g. a bag's command
     latencies; ``base`` and ``jitter`` then unused). ``floor``: the delay is at least this
-    (a fixed actuation delay that a late command can only push later).
+    (a fixed actuation delay that a late command can only push later). ``quantum``: the delay
+    is rounded up to a multiple of this (a plant that applies commands on its integration grid;
+    it also lets the plant integrator reuse its per-step-length schemes), 0 = not rounded.
     """
 
     distribution: str = "uniform"
@@ -163,13 +165,15 @@ class DelaySampler:
     probability: float = 0.5
     samples: tuple[float, ...] = ()
     floor: float = 0.0
+    quantum: float = 0.0
 
     def __post_init__(self) -> None:
         if self.distribution not in ("uniform", "exponential", "bernoulli", "empirical"):
             raise ValueError(f"unknown delay distribution {self.distribution!r}")
         if self.distribution == "empirical" and not self.samples:
             raise ValueError("an empirical delay distribution needs samples")
-        if min(self.base, self.jitter, self.floor) < 0 or not 0 <= self.probability <= 1:
+        if min(self.base, self.jitter, self.floor, self.quantum) < 0 \
+                or not 0 <= self.probability <= 1:
             raise ValueError("delays, jitter and floor must be >= 0, probability in [0, 1]")
 
     def __call__(self, rng: np.random.Generator) -> float:
@@ -181,7 +185,10 @@ class DelaySampler:
             value = self.base + self.jitter * float(rng.exponential())
         else:
             value = self.base + (self.jitter if rng.random() < self.probability else 0.0)
-        return max(value, self.floor)
+        value = max(value, self.floor)
+        if self.quantum > 0:
+            value = self.quantum * math.ceil(value / self.quantum - 1e-9)
+        return value
 
     def mean(self) -> float:
         """Mean of the distribution before the floor is applied (s)."""

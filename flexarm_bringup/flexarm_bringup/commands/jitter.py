@@ -36,6 +36,8 @@ def _add_map_options(p, standalone: bool) -> None:
     p.add_argument("--latency-bag", default=None, metavar="BAG",
                    help="draw the latency from this bag's command latencies instead")
     p.add_argument("--samples", type=int, default=8, help="Monte-Carlo runs per cell")
+    p.add_argument("--delay-quantum", type=float, default=1e-4, metavar="S",
+                   help="round each delay up to a multiple of S (the plant's grid; 0 = exact)")
     p.add_argument("--mean-square", action="store_true",
                    help="also the linear mean-square growth of every cell (slow: ~5 s a cell)")
 
@@ -80,7 +82,8 @@ def cmd_jitter_map(args) -> int:
         jitters=parse_range(args.jitter_range, "--jitter-range"),
         models=[m.strip() for m in args.models.split(",") if m.strip()],
         distribution=args.distribution, base=args.latency_base, probability=args.probability,
-        latencies=latencies, samples=args.samples, duration=args.duration,
+        latencies=latencies, samples=args.samples, quantum=args.delay_quantum,
+        duration=args.duration,
         variant=args.variant, initial=args.initial, mean_square=args.mean_square)
     if min(config.dts) <= 0:
         raise ValueError("--dt-range: sample periods must be positive")
