@@ -10,14 +10,14 @@ Actuation models (what a command's delay after its sample is, per sample, in s):
 The latency ``L`` is ``base + jitter * X`` with ``X`` from a parametric distribution
 (:class:`flexarm_observer.boundary.DelaySampler`: uniform, exponential or a two-point
 ``bernoulli``), or drawn from a measured histogram (a bag's command latencies; then the map has
-one row). Delays are rounded up to ``quantum`` (default 0.1 ms, as a plant applying
-commands on its integration grid; unrounded random piece lengths make the plant integrator
-build a new scheme per piece, about 15 times slower). Each cell runs ``samples`` offline
-Monte-Carlo runs (seeds 0..samples-1) through the executor (:mod:`.executors`) and reports the probability of converging; the boundary of a row
-is the first ``dt`` where that probability drops below one half. Beside it, the linear analysis
-(:mod:`flexarm_observer.jitter`): the critical ``dt`` of the loop with the row's *constant*
-delay (its lower edge, ``base`` or ``D``), and, with ``mean_square``, the mean-square growth rate
-of each cell's random delay.
+one row). Delays are rounded up to ``quantum`` (default 0.1 ms, as a plant applying commands on
+its integration grid; unrounded random piece lengths make the plant integrator build a new
+scheme per piece, about 15 times slower). Each cell runs ``samples`` offline Monte-Carlo runs
+(seeds 0..samples-1) through the executor (:mod:`.executors`) and reports the probability of
+converging; the boundary of a row is the first ``dt`` where that probability drops below one
+half. Beside it, the linear analysis (:mod:`flexarm_observer.jitter`): the critical ``dt`` of
+the loop with the row's *constant* delay (its lower edge, ``base`` or ``D``), and, with
+``mean_square``, the mean-square growth rate of each cell's random delay.
 """
 
 from __future__ import annotations
