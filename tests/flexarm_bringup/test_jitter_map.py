@@ -60,3 +60,22 @@ def test_two_point_jitter_at_4_ms(tmp_path):
     json.dumps(record)
     plot_jitter_map(record, tmp_path / "map.png")
     assert (tmp_path / "map.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_sweep_jitter_map_cli(tmp_path):
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-m", "flexarm_bringup.cli", "sweep", "--case", "fig8", "--dt-range",
+         "0.004:0.004:0.001", "--jitter-map", "--jitter-range", "0.001",
+         "--distribution", "bernoulli", "--models", "on-arrival", "--samples", "1",
+         "--duration", "4", "--out", str(tmp_path), "--json"],
+        capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    data = json.loads(done.stdout)
+    cell = data["maps"][0]["rows"][0]["cells"][0]
+    assert data["maps"][0]["model"] == "on-arrival" and cell["runs"] == 1
+    assert cell["converged_probability"] == 0.0 and cell["diverged"] == 1
+    assert (tmp_path / "jitter_map.png").is_file() and (tmp_path / "jitter_map.json").is_file()
