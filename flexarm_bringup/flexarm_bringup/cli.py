@@ -19,6 +19,9 @@ COMMAND_MODULES = (
     "flexarm_bringup.commands.param",  # param get / set
     "flexarm_bringup.commands.analyze",  # analyze BAG
     "flexarm_bringup.commands.reproduce",  # reproduce (docs/reproduction.md)
+    "flexarm_bringup.commands.sweep",  # sweep (critical dt over a dt range)
+    "flexarm_bringup.commands.jitter",  # jitter-map (P(converged) over dt and jitter)
+    "flexarm_bringup.commands.replay",  # replay BAG (the offline twin of a run)
 )
 
 
