@@ -39,10 +39,19 @@ import numpy as np
 from .config import LoopVariant
 from .controller import ControllerDesign
 from .linear_model import LinearModel, linear_model
+from .loops import LOOPS, LoopSpec, loop_for
 from .stability import spectral_radius
 
-#: Loop variants that :func:`sampled_loop` builds from python-control blocks.
-SUPPORTED_VARIANTS = (LoopVariant.STANDARD, LoopVariant.DELAY_U, LoopVariant.DELAY_U_DELTA)
+
+def _built_here(spec: LoopSpec) -> bool:
+    """A loop these python-control blocks express: the exact ZOH estimator step, held over the
+    interval, with a whole number of samples of delay on u (and delta)."""
+    return (spec.fine_method == "exact" and spec.coarse_method == "exact"
+            and not spec.predictive)
+
+
+#: Loop variants that :func:`closed_loop` builds from python-control blocks.
+SUPPORTED_VARIANTS = tuple(v for v, spec in LOOPS.items() if _built_here(spec))
 
 
 def _control():
@@ -126,16 +135,18 @@ def closed_loop(design: ControllerDesign, channel: int, dt: float | None = None,
     from ``t_{k+1}``) and ``delay_u_delta`` (the measurement is one sample old as well).
     """
     control = _control()
-    variant = LoopVariant(variant)
-    if variant not in SUPPORTED_VARIANTS or (dt is None and variant != LoopVariant.STANDARD):
+    spec = loop_for(variant)
+    delayed = spec.command_delay > 0 or spec.delayed_delta
+    if not _built_here(spec) or (dt is None and delayed):
         raise ValueError(f"closed_loop builds {', '.join(v.value for v in SUPPORTED_VARIANTS)} "
-                         f"(sampled), standard (continuous); got {variant.value}")
+                         f"(sampled), standard (continuous); got {spec.variant.value}")
     plant = plant_system(design, channel, dt, damping, model)
     controller = controller_system(design, channel, dt)
-    if variant in (LoopVariant.DELAY_U, LoopVariant.DELAY_U_DELTA):
-        plant = control.series(_unit_delay(dt), plant)  # u through z^-1, then the plant
-    if variant == LoopVariant.DELAY_U_DELTA:
-        controller = control.series(_unit_delay(dt), controller)  # delta through z^-1
+    if dt is not None:
+        for _ in range(spec.command_delay):
+            plant = control.series(_unit_delay(dt), plant)  # u through z^-1, then the plant
+        if spec.delayed_delta:
+            controller = control.series(_unit_delay(dt), controller)  # delta through z^-1
     return control.feedback(plant, controller, sign=+1)
 
 
