@@ -46,13 +46,14 @@ class ReplayInputs:
     case: str
     mode: str | None
     sample_period: float
-    duration: float
+    duration: float  # the twin's run time: the run's stop_time if recorded, else the bag's
     times: dict[int, float]
     missed: list[int]
     dropped: list[int]
     source: str  # 'actuation' or the fallback used
     observer_overrides: dict[str, Any]
     plant_overrides: dict[str, Any]
+    recorded_until: float  # samples from here on have no recorded timing
 
 
 def read_actuation(path) -> list[dict[str, Any]]:
@@ -130,7 +131,10 @@ def replay_inputs(series, events: list[dict[str, Any]], case: str | None = None,
     computed = sorted(set(k_of_command.values()))
     last_k = computed[-1]
     plant_t = series.t(series.plant["stamp_ns"]) if series.plant else np.zeros(0)
-    duration = max(float(plant_t[-1]) if plant_t.size else 0.0, (last_k + 1) * dt)
+    # the run's own horizon (its plant stop_time) when recorded: a run that diverged early
+    # still gets a twin over the whole run, whose verdict is then comparable
+    duration = max(float(plant_t[-1]) if plant_t.size else 0.0, (last_k + 1) * dt,
+                   float(plant.get("stop_time") or 0.0))
     missed = sorted(set(range(1, last_k + 1)) - set(computed))
     times: dict[int, float] = {}
     dropped: list[int] = []
@@ -168,8 +172,14 @@ def replay_inputs(series, events: list[dict[str, Any]], case: str | None = None,
         if k not in times:
             dropped.append(k)
             times[k] = NEVER_S
+    # past the recorded commands (a run that diverged and stopped early): each command acts
+    # the run's actuation delay after its sample (on arrival: at once; nothing was recorded)
+    after = float(actuation_delay if actuation_delay is not None
+                  else plant.get("actuation_delay", 0.0) if mode != "lockstep" else 0.0)
+    for k in range(last_k + 1, int(math.ceil(duration / dt - 1e-9)) + 1):
+        times[k] = k * dt + after
     return ReplayInputs(name, mode, dt, duration, times, missed, dropped, source, observer,
-                        plant)
+                        plant, (last_k + 1) * dt)
 
 
 def _controller_parameters(inputs: ReplayInputs, overrides: dict[str, Any]):
@@ -234,6 +244,7 @@ def replay(path, case: str | None = None, actuation_delay: float | None = None,
         "replayed": {"case": inputs.case, "mode": inputs.mode,
                      "sample_period_s": inputs.sample_period, "duration_s": inputs.duration,
                      "application_times": inputs.source, "commands": len(inputs.times),
+                     "recorded_until_s": inputs.recorded_until,
                      "missed_samples": inputs.missed, "dropped_commands": inputs.dropped,
                      "variant": params.variant.value},
     }
