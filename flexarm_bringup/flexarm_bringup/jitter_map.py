@@ -121,7 +121,7 @@ def _specs(config: JitterMapConfig):
                 for seed in seeds:
                     cells.append(((model, jitter, dt), PointSpec(
                         case=config.case, sample_period=float(dt),
-                        duration=float(config.duration), variant=config.variant,
+                        duration=float(config.duration or 0.0), variant=config.variant,
                         initial=config.initial, delays=sampler, seed=seed)))
     return cells
 
@@ -154,12 +154,12 @@ def run_jitter_map(config: JitterMapConfig, executor, progress=None) -> dict[str
     _, params, design = _design_for(PointSpec(config.case, config.dts[0], 1.0,
                                               variant=config.variant, initial=config.initial))
     dt_min, dt_max = min(config.dts), max(config.dts)
-    maps = []
+    maps: list[dict[str, Any]] = []
     for model in config.models:
-        rows = []
+        rows: list[dict[str, Any]] = []
         for jitter in config.rows(model):
             sampler = config.sampler(model, jitter)
-            cells_out = []
+            cells_out: list[dict[str, Any]] = []
             for dt in config.dts:
                 runs = grouped[(model, jitter, dt)]
                 p = sum(r["converged"] for r in runs) / len(runs)
@@ -179,14 +179,14 @@ def run_jitter_map(config: JitterMapConfig, executor, progress=None) -> dict[str
             edge = 0.0 if sampler is None else max(sampler.floor, sampler.base
                                                    if sampler.distribution != "empirical"
                                                    else float(np.min(sampler.samples)))
-            row = {"jitter_s": jitter, "boundary_dt_s": boundary, "cells": cells_out,
-                   "constant_delay_s": edge}
+            row: dict[str, Any] = {"jitter_s": jitter, "boundary_dt_s": boundary,
+                                   "cells": cells_out, "constant_delay_s": edge}
             rows.append(row)
         maps.append({"model": model, "rows": rows})
     # the linear edge: the constant-delay loop (modified z-transform), per distinct delay
-    linear = {}
+    linear: dict[float, dict[str, Any]] = {}
     for row in (r for m in maps for r in m["rows"]):
-        delay = row["constant_delay_s"]
+        delay = float(row["constant_delay_s"])
         if delay not in linear:
             linear[delay] = {
                 "delay_s": delay,

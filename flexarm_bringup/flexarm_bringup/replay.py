@@ -64,13 +64,13 @@ def read_actuation(path) -> list[dict[str, Any]]:
     from .bag_types import make_typestore
 
     typestore = make_typestore([ACTUATION_TYPE])
-    events = []
+    events: list[dict[str, Any]] = []
     with AnyReader([_resolve_path(path)], default_typestore=typestore) as reader:
         connections = [c for c in reader.connections if c.msgtype == ACTUATION_TYPE]
         if not connections:  # (an empty list would mean every connection)
             return events
         for connection, _recv, raw in reader.messages(connections=connections):
-            msg = reader.deserialize(raw, connection.msgtype)
+            msg: Any = reader.deserialize(raw, connection.msgtype)
             events.append({
                 "stamp_ns": int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec),
                 "command_sequence": int(msg.command_sequence),

@@ -449,7 +449,7 @@ def run_sweep(config: SweepConfig, executor=None, progress: ProgressBar | None =
 
     started = time.monotonic()
     c = config
-    base = PointSpec(case=c.case, sample_period=c.dts[0], duration=float(c.duration),
+    base = PointSpec(case=c.case, sample_period=c.dts[0], duration=float(c.duration or 0.0),
                      variant=c.variant, initial=c.initial,
                      actuation=None if c.mode != "offline" else c.actuation)
     _, params, design = _design_for(base)
@@ -466,6 +466,7 @@ def run_sweep(config: SweepConfig, executor=None, progress: ProgressBar | None =
         linear_critical = found[0].start_s if found else None
 
     own = None
+    run: Callable[[Any], dict[str, Any]]
     if c.mode == "offline":
         if executor is None:
             from .executors import LocalExecutor
@@ -486,7 +487,7 @@ def run_sweep(config: SweepConfig, executor=None, progress: ProgressBar | None =
             Path(record_dir).mkdir(parents=True, exist_ok=True)
 
         def make(dt: float):
-            return DdsPoint(c.case, float(dt), c.mode, float(c.duration), c.repeats,
+            return DdsPoint(c.case, float(dt), c.mode, float(c.duration or 0.0), c.repeats,
                             c.actuation, c.variant, c.initial, record_dir,
                             tuple(c.extra_params))
         name = f"flexarm run x{pool.size} (domains {ids})"

@@ -94,24 +94,25 @@ def delay_growth(design, dt: float, delay: float, variant=LoopVariant.STANDARD,
     return growth_rate(rho, dt)
 
 
-def mean_square_growth(design, dt: float, delays: Sequence[float],
-                       weights: Sequence[float] | None = None,
+def mean_square_growth(design, dt: float, delays: Sequence[float] | np.ndarray,
+                       weights: Sequence[float] | np.ndarray | None = None,
                        variant=LoopVariant.STANDARD, plant=None) -> float:
     """Mean-square growth rate (1/s) of the loop with an i.i.d. delay per sample.
 
     ``delays`` (s, each in ``[0, dt)``) with probabilities ``weights`` (default equal): a
     quadrature of the delay distribution or a histogram's bins.
     """
-    delays = np.asarray(delays, dtype=float)
-    if np.any(delays < 0) or np.any(delays >= dt):
+    values = np.asarray(delays, dtype=float)
+    if np.any(values < 0) or np.any(values >= dt):
         raise ValueError("the mean-square analysis takes delays in [0, dt) (no reordering)")
-    w = np.full(len(delays), 1.0 / len(delays)) if weights is None else np.asarray(weights, float)
-    if len(w) != len(delays) or np.any(w < 0) or not math.isclose(w.sum(), 1.0, rel_tol=1e-9):
+    w = np.full(len(values), 1.0 / len(values)) if weights is None else np.asarray(weights, float)
+    if len(w) != len(values) or np.any(w < 0) or not math.isclose(w.sum(), 1.0, rel_tol=1e-9):
         raise ValueError("weights must be non-negative, one per delay, summing to 1")
     plant = plant or plant_linear_model(design)
     worst = -math.inf
     for channel in (0, 1):
-        mats = [delayed_loop_matrix(plant, design, channel, dt, d, variant) for d in delays]
+        mats = [delayed_loop_matrix(plant, design, channel, dt, float(d), variant)
+                for d in values]
         # E[M (x) M] acting on vec(P): the second-moment recursion (dense; n^2 ~ 1400)
         second_moment = sum(wi * np.kron(mi, mi) for wi, mi in zip(w, mats, strict=True))
         value = np.linalg.eigvals(second_moment)
