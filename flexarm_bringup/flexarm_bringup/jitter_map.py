@@ -51,15 +51,18 @@ def parse_range(text: str, what: str) -> list[float]:
 
 def bag_latencies(path) -> np.ndarray:
     """Command latencies (s) of a recorded run: plant receipt minus measurement stamp."""
-    from .bag_analysis import loop_timing, read_bag
+    from flexarm_observer.trajectory import LoopTiming
+
+    from .bag_analysis import read_bag
 
     series = read_bag(path)
     c, p = series.commands, series.plant
     if not len(c.get("sequence", ())) or not len(p.get("sequence", ())):
         raise ValueError(f"{path}: no commands and plant states to take latencies from")
-    timing = loop_timing(c["sequence"], c["stamp_ns"], c["measurement_stamp_ns"],
-                         c["sample_period"], p["command_sequence"], p["command_received_ns"])
-    latency = np.asarray(timing["series"]["latency_s"], dtype=float)
+    timing = LoopTiming.from_commands(c["sequence"], c["stamp_ns"], c["measurement_stamp_ns"],
+                                      c["sample_period"], p["command_sequence"],
+                                      p["command_received_ns"])
+    latency = np.asarray(timing.latency_s, dtype=float)
     latency = latency[np.isfinite(latency) & (latency >= 0)]
     if not latency.size:
         raise ValueError(f"{path}: the bag has no command latencies")
@@ -112,6 +115,9 @@ class JitterMapConfig:
 
 
 def _specs(config: JitterMapConfig):
+    from .cases import load_case
+
+    arm_case, case_params = load_case(config.case)
     cells = []
     for model in config.models:
         for jitter in config.rows(model):
@@ -120,9 +126,10 @@ def _specs(config: JitterMapConfig):
                 seeds = [None] if sampler is None else list(range(config.samples))
                 for seed in seeds:
                     cells.append(((model, jitter, dt), PointSpec(
-                        case=config.case, sample_period=float(dt),
+                        case=arm_case, sample_period=float(dt),
                         duration=float(config.duration or 0.0), variant=config.variant,
-                        initial=config.initial, delays=sampler, seed=seed)))
+                        initial=config.initial, delays=sampler, seed=seed,
+                        controller_params=case_params)))
     return cells
 
 
@@ -151,8 +158,12 @@ def run_jitter_map(config: JitterMapConfig, executor, progress=None) -> dict[str
     for (key, _), rec in zip(cells, results, strict=True):
         grouped.setdefault(key, []).append(rec)
 
-    _, params, design = _design_for(PointSpec(config.case, config.dts[0], 1.0,
-                                              variant=config.variant, initial=config.initial))
+    from .cases import load_case
+
+    arm_case, case_params = load_case(config.case)
+    _, params, design = _design_for(PointSpec(arm_case, config.dts[0], 1.0,
+                                              variant=config.variant, initial=config.initial,
+                                              controller_params=case_params))
     dt_min, dt_max = min(config.dts), max(config.dts)
     maps: list[dict[str, Any]] = []
     for model in config.models:

@@ -60,7 +60,7 @@ def read_actuation(path) -> list[dict[str, Any]]:
     """The bag's ActuationEvents as dicts (stamps in ns); empty if it has none."""
     from rosbags.highlevel import AnyReader
 
-    from .bag_analysis import _resolve_path
+    from .bag_reader import _resolve_path
     from .bag_types import make_typestore
 
     typestore = make_typestore([ACTUATION_TYPE])
@@ -86,7 +86,7 @@ def bag_custom_data(path) -> dict[str, str]:
     """The ``custom_data`` of a bag's ``metadata.yaml`` (empty if it has none)."""
     import yaml
 
-    from .bag_analysis import _resolve_path
+    from .bag_reader import _resolve_path
 
     bag = _resolve_path(path)
     meta = (bag if bag.is_dir() else bag.parent) / "metadata.yaml"
@@ -230,7 +230,9 @@ def replay(path, case: str | None = None, actuation_delay: float | None = None,
     inputs = replay_inputs(series, events, case, actuation_delay)
     params = _controller_parameters(inputs, observer_overrides or {})
     run = summarize(series, inputs.case)
-    twin = simulate(inputs.case, params, sample_period=inputs.sample_period,
+    from .cases import load_case
+
+    twin = simulate(load_case(inputs.case)[0], params, sample_period=inputs.sample_period,
                     duration=inputs.duration, initial=initial, unified=False,
                     actuation=Replayed(inputs.times), missed_samples=inputs.missed)
     difference = tip_angle_difference_deg(series, twin)

@@ -449,9 +449,13 @@ def run_sweep(config: SweepConfig, executor=None, progress: ProgressBar | None =
 
     started = time.monotonic()
     c = config
-    base = PointSpec(case=c.case, sample_period=c.dts[0], duration=float(c.duration or 0.0),
+    from .cases import load_case
+
+    arm_case, case_params = load_case(c.case)
+    base = PointSpec(case=arm_case, sample_period=c.dts[0], duration=float(c.duration or 0.0),
                      variant=c.variant, initial=c.initial,
-                     actuation=None if c.mode != "offline" else c.actuation)
+                     actuation=None if c.mode != "offline" else c.actuation,
+                     controller_params=case_params)
     _, params, design = _design_for(base)
     windows = []
     scan = None

@@ -223,7 +223,8 @@ def actuation_model(spec: PointSpec):
     from flexarm_plant import actuation
 
     if spec.delays is not None:
-        return actuation.RandomDelay(spec.delays, spec.seed)
+        return actuation.RandomDelay(spec.delays, 0 if spec.seed is None else spec.seed)
+    assert spec.actuation is not None  # a named model other than the default
     return actuation.parse_actuation(spec.actuation)
 
 
@@ -251,7 +252,7 @@ def run_point(spec: PointSpec) -> dict[str, Any]:
         "final_tip_error_m": result.summary_dict()["final_tip_error_m"],
         "divergence_reason": result.divergence_reason,
         "seed": spec.seed,
-        "wall_time_s": float(result.wall_time_s),
+        "wall_time_s": result.wall_time_s,
     }
 
 

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
+from flexarm_bringup.cases import load_case
 from flexarm_bringup.executors import LocalExecutor
 from flexarm_bringup.jitter_map import JitterMapConfig, parse_range, plot_jitter_map, run_jitter_map
 from flexarm_observer.boundary import DelaySampler, PointSpec, run_point
+
+FIG8 = load_case("fig8")
 
 
 def test_parse_range():
@@ -52,7 +56,8 @@ def test_two_point_jitter_at_4_ms(tmp_path):
     assert probability("delay:0.001", 1) == 1.0
     # each cell is the fraction of its own seeds' runs
     for seed in (0, 1):
-        spec = PointSpec("fig8", 0.004, 8.0, delays=config.sampler("on-arrival", 0.001),
+        spec = PointSpec(FIG8[0], 0.004, 8.0, controller_params=FIG8[1],
+                         delays=config.sampler("on-arrival", 0.001),
                          seed=seed)
         assert not run_point(spec)["converged"]
     assert config.sampler("on-arrival", 0.001) == DelaySampler(
@@ -79,3 +84,23 @@ def test_sweep_jitter_map_cli(tmp_path):
     assert data["maps"][0]["model"] == "on-arrival" and cell["runs"] == 1
     assert cell["converged_probability"] == 0.0 and cell["diverged"] == 1
     assert (tmp_path / "jitter_map.png").is_file() and (tmp_path / "jitter_map.json").is_file()
+
+
+def test_latencies_of_a_bag_are_its_command_latencies(tmp_path):
+    """--latency-bag draws from the bag's own command latencies (plant receipt - stamp)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).with_name("test_bag_analysis.py")
+    spec = importlib.util.spec_from_file_location("bag_analysis_cases", path)
+    cases = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cases)
+
+    from flexarm_bringup.bag_analysis import analyze
+    from flexarm_bringup.jitter_map import bag_latencies
+
+    bag = cases.good_bag(tmp_path)
+    latencies = bag_latencies(bag)
+    summary = analyze(bag, case="fig8")
+    assert latencies.size == summary["latency_samples"]
+    assert float(np.percentile(latencies, 99)) == pytest.approx(summary["latency_p99_s"])

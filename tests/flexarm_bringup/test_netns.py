@@ -15,6 +15,7 @@ import time
 import pytest
 
 from flexarm_bringup import netns
+from flexarm_bringup.cases import load_case
 from flexarm_bringup.netns import LinkNamespaces, NetnsError, loss_ruleset
 
 REASON = netns.unavailable()
@@ -207,7 +208,7 @@ def test_lockstep_across_a_lossy_veth_equals_simulate(spawn, ros_env, tmp_path, 
         left = netns.leftovers()
     assert left == [], f"left behind: {left}"
     report = _report(plant.output())
-    offline = simulate("fig8", sample_period=dt, duration=duration).summary_dict()
+    offline = simulate(*load_case("fig8"), sample_period=dt, duration=duration).summary_dict()
     print(f"\nlockstep across namespaces, {loss_percent} % loss: {report['samples']} samples in "
           f"{report['wall_time_s']:.1f} s; nft drops a->b {counters[0]}, b->a {counters[1]}")
     assert (counters[0]["dropped"] + counters[1]["dropped"] > 0) == (loss_percent > 0)

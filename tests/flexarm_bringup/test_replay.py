@@ -20,6 +20,7 @@ from rosbags.interfaces import QosTime as QT
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from flexarm_bringup.bag_types import make_typestore, message_definition
+from flexarm_bringup.cases import load_case
 from flexarm_bringup.replay import replay
 from flexarm_observer.simulation import simulate
 from flexarm_plant.actuation import FixedDelay
@@ -105,7 +106,8 @@ def write_bag(path: Path, result, delay: float, missed=(), dropped=(), actuation
 
 @pytest.fixture(scope="module")
 def delayed_run():
-    return simulate("fig8", sample_period=DT, duration=DURATION, actuation=FixedDelay(0.002))
+    return simulate(*load_case("fig8"), sample_period=DT, duration=DURATION,
+                    actuation=FixedDelay(0.002))
 
 
 def test_replay_from_actuation_events_is_exact(tmp_path, delayed_run):
@@ -132,14 +134,16 @@ def test_fallback_uses_the_recorded_actuation_delay(tmp_path, delayed_run):
 
 def test_lost_samples_and_dropped_commands_are_replayed(tmp_path):
     missed = (300, 301, 900)
-    truth = simulate("fig8", sample_period=DT, duration=DURATION, actuation=FixedDelay(0.002),
+    truth = simulate(*load_case("fig8"), sample_period=DT, duration=DURATION,
+                     actuation=FixedDelay(0.002),
                      missed_samples=missed)
     bag = write_bag(tmp_path / "bag", truth, 0.002, missed=missed)
     out = replay(bag)
     assert out["replayed"]["missed_samples"] == list(missed)
     assert out["max_tip_angle_difference_deg"] < 1e-9
     # without the lost samples the twin differs
-    plain = simulate("fig8", sample_period=DT, duration=DURATION, actuation=FixedDelay(0.002))
+    plain = simulate(*load_case("fig8"), sample_period=DT, duration=DURATION,
+                     actuation=FixedDelay(0.002))
     assert np.max(np.abs(plain.theta_tip - truth.theta_tip)) > 1e-6
 
 

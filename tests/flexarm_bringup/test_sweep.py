@@ -9,6 +9,7 @@ import sys
 
 import pytest
 
+from flexarm_bringup.cases import load_case
 from flexarm_bringup.executors import DaskExecutor, LocalExecutor, make_executor
 from flexarm_bringup.sweep import (
     DdsPoint,
@@ -100,7 +101,7 @@ def test_offline_sweep_matches_direct_runs_and_bisects():
         result = run_sweep(config, executor)
     verdicts = _verdicts(result)
     for dt in parse_dt_range(FIG10_POINTS):
-        assert verdicts[round(dt, 9)] == simulate("fig10", sample_period=dt,
+        assert verdicts[round(dt, 9)] == simulate(*load_case("fig10"), sample_period=dt,
                                                   duration=40.0).converged
     assert verdicts[0.0415] and not verdicts[0.04175] and verdicts[0.042]
     lo, hi = result.bracket_s

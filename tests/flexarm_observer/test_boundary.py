@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from flexarm_bringup.cases import load_case
 from flexarm_observer.boundary import (
     DelaySampler,
     LinearWindow,
@@ -15,7 +16,7 @@ from flexarm_observer.boundary import (
     search_boundary,
 )
 from flexarm_observer.controller import ControllerDesign
-from flexarm_observer.simulation import load_case, simulate
+from flexarm_observer.simulation import simulate
 from flexarm_observer.stability import (
     GROWTH_THRESHOLD,
     find_critical_sample_period,
@@ -23,6 +24,8 @@ from flexarm_observer.stability import (
     plant_linear_model,
     spectral_radius,
 )
+
+FIG10 = load_case("fig10")
 
 
 def _design(case: str) -> ControllerDesign:
@@ -123,7 +126,7 @@ def test_nothing_fails_gives_no_critical():
 def test_fig10_fails_below_42_ms():
     """The coarse grid (30, 50 ms) converges at both ends; the linear window at 41.6-41.9 ms
     is where the nonlinear loop fails."""
-    result = find_critical_sample_period("fig10", grid=(0.03, 0.05), tolerance=1e-4,
+    result = find_critical_sample_period(*load_case("fig10"), grid=(0.03, 0.05), tolerance=1e-4,
                                          duration=40.0)
     assert result.critical_sample_period is not None
     assert 0.0416 < result.critical_sample_period < 0.042
@@ -134,13 +137,13 @@ def test_fig10_fails_below_42_ms():
     assert any(p["role"] == "window_worst" and not p["converged"] for p in result.scan)
     assert result.runs == len(result.scan)
     # the grid's other end converges: a search on the grid alone finds no failure
-    assert simulate("fig10", sample_period=0.05, duration=40.0).converged
+    assert simulate(*load_case("fig10"), sample_period=0.05, duration=40.0).converged
 
 
 @pytest.mark.slow
 def test_find_boundary_records_linear_growth_and_windows():
-    result = find_boundary("fig10", grid=(0.041, 0.0425), tolerance=2e-4, duration=40.0,
-                           linear_step=5e-5)
+    result = find_boundary(FIG10[0], controller_params=FIG10[1], grid=(0.041, 0.0425),
+                           tolerance=2e-4, duration=40.0, linear_step=5e-5)
     data = result.to_dict()
     assert data["linear_windows"] and data["linear_critical_s"] == pytest.approx(0.04164,
                                                                                  abs=1e-4)

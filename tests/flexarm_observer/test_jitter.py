@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from flexarm_bringup.cases import load_case
 from flexarm_observer.boundary import DelaySampler
 from flexarm_observer.controller import ControllerDesign
 from flexarm_observer.jitter import (
@@ -14,7 +15,6 @@ from flexarm_observer.jitter import (
     mean_square_growth,
     quadrature,
 )
-from flexarm_observer.simulation import load_case
 from flexarm_observer.stability import loop_matrix, plant_linear_model, scan_linear
 
 DT = 0.004

@@ -5,7 +5,7 @@
 
   Only the observer publishes joint_command (or the link relay, when the observer sits behind
   it on link/joint_command); only the plant publishes tip_measurement, plant_state and actuation;
-  only the runner may call the plant's start and reset services. Each node gets an enclave:
+  only the runner may call the plant's start, rearm and reset services. Each node gets an enclave:
 
     ros2 security create_keystore keys
     for e in plant observer link recorder runner; do
@@ -41,6 +41,7 @@
           </topics>
           <services reply="ALLOW">
             <service>~/start</service>
+            <service>~/rearm</service>
             <service>~/reset</service>
             <service>~/describe_parameters</service>
             <service>~/get_parameter_types</service>
@@ -163,6 +164,7 @@
           </topics>
           <services request="ALLOW">
             <service>/plant/start</service>
+            <service>/plant/rearm</service>
             <service>/plant/reset</service>
             <service>/observer/reset</service>
           </services>
