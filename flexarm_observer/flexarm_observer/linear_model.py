@@ -3,7 +3,7 @@
 For any number of elements ``n`` (the 12-element plant and the 4-element observer alike),
 built on :class:`flexarm_plant.model.ArmModel` and the final state
 :class:`flexarm_plant.equilibrium.Equilibrium` (``theta^f``, ``phi^f`` and ``d`` from the
-*plant* model, ``equations.md`` §6, §17). Everything follows ``equations.md`` §7-§9:
+*plant* model, docs/model.md §6). Everything follows docs/model.md §8-§9, eqs (37)-(62):
 
 * state vectors (37)-(39), 0-based here: channel 1
   ``alpha_1 = [U_y(1..n), theta', U_y_dot(1..n), theta_dot]``, channel 2

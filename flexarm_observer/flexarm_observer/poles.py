@@ -1,7 +1,7 @@
 """Pole placement: the paper's desired poles (eqs 72-76) and Bass-Gura gains (eqs 77-81).
 
 Each channel ``(A-hat_k, B-hat_k, H-hat_k)`` of size ``N = 2 n-hat + 2`` is a separate SISO
-design (``A`` is block diagonal, ``equations.md`` §11).
+design (``A`` is block diagonal, docs/model.md §8, "No linear coupling between the channels").
 
 Desired poles, literal shift rule (75)-(76)
     ``omega_1 > omega_2 > ... > omega_n`` are the observer model's natural frequencies
@@ -10,7 +10,7 @@ Desired poles, literal shift rule (75)-(76)
     ``lambda_i = lambda_0 exp(-xi omega_ceil(i/2) / omega_1)``; the rigid pair becomes a double
     real pole at ``-lambda_0``. The observer uses ``gamma_0`` and ``zeta`` the same way.
 
-Bass-Gura, in the dimensionally consistent form of ``equations.md`` §11
+Bass-Gura, in the dimensionally consistent form of docs/model.md §11, eqs (77)-(81)
     ``C = (a_c - a)^T (Ctrb T)^{-1}`` and ``L = (T^T Obsv)^{-1} (a_o - a)`` with ``a`` the
     open-loop coefficients of ``det(sI - A)``, ``T`` the upper-triangular Toeplitz matrix of
     (79) (the paper's ``W^{-1}``), ``Ctrb = [B, AB, ...]``, ``Obsv = [H; HA; ...]``.

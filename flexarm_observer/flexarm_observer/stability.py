@@ -1,7 +1,7 @@
 """Stability of the sampled loop: the linearised analysis and the nonlinear bisection.
 
 Linearised sampled loop (fine stage, about the target): per channel ``k`` (the channels do not
-couple linearly, ``equations.md`` §8) the plant is the ``n``-element linear model ``A_k, B_k``
+couple linearly, docs/model.md §8) the plant is the ``n``-element linear model ``A_k, B_k``
 *with* its damping, discretised with a zero-order hold over ``dt``; the measurement is
 ``delta_k = H_k alpha_k``; the estimator is the ``n-hat`` design with the exact discretisation
 ``alpha-hat <- Phi alpha-hat + Gamma_u u + Gamma_delta delta`` and ``u_k = -C_k alpha-hat_k``:
@@ -16,7 +16,7 @@ by one RK4 step. (``COARSE_UNHELD`` changes nothing near the target: same matrix
 The spectral radius ``rho(dt)`` is not monotone in ``dt``: lightly damped plant modes alias
 into and out of instability windows (``omega dt`` near multiples of ``pi``). So the scan is fine
 and *every* crossing is reported. Undamped (``beta = 0``), the continuous loop is itself only
-marginal (max Re about +1e-5 .. +0.02 1/s from the unmodelled plant modes, ``equations.md``
+marginal (max Re about +1e-5 .. +0.02 1/s from the unmodelled plant modes, docs/model.md
 §11), so ``rho`` is barely above 1 for all small ``dt``. The criterion therefore uses the
 equivalent continuous growth rate ``sigma = ln(rho) / dt`` (1/s): the loop counts as unstable
 where ``sigma`` exceeds :data:`GROWTH_THRESHOLD` (0.05 1/s: a factor ``e^1.5`` over 30 s, the

@@ -77,7 +77,7 @@ class ArmCase:
         return ArmModel(arm)
 
     def equilibrium(self) -> Equilibrium:
-        """The final state from the plant model (``equations.md`` §6, §17)."""
+        """The final state from the plant model (docs/model.md §6, eqs (23)-(29))."""
         return solve_target(self.model(), self.target)
 
     def initial_state(self, dynamics: ArmDynamics):

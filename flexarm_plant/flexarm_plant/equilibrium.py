@@ -2,7 +2,7 @@
 
 Given a target tip position, find ``theta^f``, ``phi^f``, the slide ``d`` and
 ``U_z^f`` so that the statically deflected arm puts its tip on the target
-(``equations.md`` §6). Angles in radians, lengths in metres.
+(docs/model.md §6). Angles in radians, lengths in metres.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def solve_target(
 
     With ``k = delta_0 / r^t < 1`` the scalar equation
     ``h(phi) = phi + asin(delta_0 sin(phi) / r^t) - phi^t = 0`` has a unique
-    root in ``[0, phi^t]`` (``equations.md`` §6). Raises
+    root in ``[0, phi^t]`` (docs/model.md §6). Raises
     :class:`NoEquilibriumError` where no solution exists.
     """
     radius, phi_t = float(target.radius), float(target.phi)

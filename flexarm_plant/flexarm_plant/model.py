@@ -3,7 +3,7 @@
 Pure numpy; no ROS. One model serves the 12-element plant and the
 4-element observer: build it with ``ArmParameters(..., elements=n)``.
 
-Conventions (see ``shared/physics/equations.md`` §1, §5):
+Conventions (see docs/model.md §1, §3 and §5):
 
 * nodes ``i = 0..n`` at ``X_i = i l / n``; node 0 is clamped at the hub;
 * element stiffness eq (14), assembly, clamp, static condensation eq (19);

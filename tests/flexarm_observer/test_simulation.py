@@ -236,7 +236,7 @@ def test_linear_sampled_loop_tends_to_the_continuous_loop():
     cont = max(
         np.linalg.eigvals(continuous_loop_matrix(plant, design, k)).real.max() for k in (0, 1)
     )
-    assert cont == pytest.approx(-0.1001, abs=5e-4)  # equations.md §11, Fig 10, beta = 0.002
+    assert cont == pytest.approx(-0.1001, abs=5e-4)  # docs/model.md §11, Fig 10, beta = 0.002
     rho = spectral_radius(plant, design, 1e-4)[0]
     assert growth_rate(rho, 1e-4) == pytest.approx(cont, abs=1e-3)
     sizes = {v: loop_matrix(plant, design, 0, 0.01, v).shape[0] for v in LoopVariant
