@@ -12,5 +12,6 @@ Pure Python (numpy, scipy, mpmath). Modules:
 * :mod:`.simulation` - the offline closed loop (plant + controller) and its outputs;
 * :mod:`.stability` - the linearised sampled loop and the critical sample period.
 
-Equation numbers are the paper's; docs/model.md derives them and lists the corrections of the OCR text.
+Equation numbers are the paper's; docs/model.md derives them and lists the corrections
+of the OCR text.
 """

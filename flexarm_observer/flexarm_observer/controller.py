@@ -95,7 +95,7 @@ class ControllerDesign:
     arm_case : ArmCase
     params : ControllerParameters
     equilibrium : Equilibrium
-        The final state from the *plant* model (docs/model.md §6, "Which model defines the final state").
+        The final state from the *plant* model (docs/model.md §6).
     observer_model : ArmModel
         The ``n-hat``-element model (same arm, undamped).
     observer_dynamics : ArmDynamics

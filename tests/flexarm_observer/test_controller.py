@@ -209,7 +209,7 @@ def test_update_coarse_then_fine_and_the_estimator_tracks_the_joints():
     k1 = switched[0]
     assert all(o.mode == "coarse" for o in outs[:k1]) and all(o.mode == "fine" for o in outs[k1:])
     assert controller.switch_time == pytest.approx(k1 * dt)
-    assert 2.0 < controller.switch_time < 2.6  # PD poles -1.03, -38.97 1/s (docs/model.md §10, eqs (68)-(69))
+    assert 2.0 < controller.switch_time < 2.6  # PD poles -1.03, -38.97 1/s (docs/model.md §10)
     # the switch condition (eq 70) holds on the joints at t_1 and not one sample earlier
     eq, e = design.equilibrium, design.params.switch_threshold
     z1, z0 = states[k1], states[k1 - 1]
