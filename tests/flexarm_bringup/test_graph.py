@@ -18,11 +18,9 @@ import socket
 import subprocess
 import sys
 import time
-import types
 
 import pytest
 
-from conftest import REPO_ROOT
 from flexarm_bringup.cases import load_case
 
 CLI = [sys.executable, "-m", "flexarm_bringup.cli"]
@@ -99,42 +97,13 @@ def test_param_values_parse_like_ros2_param():
     assert value != value  # NaN
 
 
-def test_launch_file_mirrors_the_runner(monkeypatch):
-    """Run generate_launch_description with stand-ins for launch/launch_ros (not installed here)."""
-    created = {}
+def test_launch_file_mirrors_the_runner():
+    """generate_launch_description, run with stand-ins for launch/launch_ros (not installed)."""
+    from _launch import launch
 
-    class LaunchConfiguration:
-        def __init__(self, name):
-            self.name = name
-
-        def perform(self, context):
-            return context[self.name]
-
-    class Node:
-        def __init__(self, **kwargs):
-            created[kwargs["name"]] = kwargs
-
-    def fake(name, **attrs):
-        module = types.ModuleType(name)
-        module.__dict__.update(attrs)
-        monkeypatch.setitem(sys.modules, name, module)
-
-    fake("launch", LaunchDescription=lambda entities: entities)
-    fake("launch.actions", DeclareLaunchArgument=lambda name, **kw: ("arg", name, kw),
-         OpaqueFunction=lambda function: ("opaque", function))
-    fake("launch.substitutions", LaunchConfiguration=LaunchConfiguration)
-    fake("launch_ros", )
-    fake("launch_ros.actions", Node=Node)
-    path = REPO_ROOT / "flexarm_bringup" / "launch" / "flexarm.launch.py"
-    namespace: dict = {"__name__": "flexarm_launch"}
-    exec(compile(path.read_text(), str(path), "exec"), namespace)
-    entities = namespace["generate_launch_description"]()
-    args = {e[1]: e[2]["default_value"] for e in entities if e[0] == "arg"}
+    args, created = launch({"case": "fig8", "mode": "realtime", "sample_period": "0.004"})
     assert args == {"case": "fig8", "sample_period": "", "mode": "realtime", "duration": "0",
                     "actuation_delay": "", "params_file": ""}
-    opaque = next(e[1] for e in entities if e[0] == "opaque")
-    opaque({"case": "fig8", "mode": "realtime", "sample_period": "0.004", "duration": "0",
-            "actuation_delay": "", "params_file": ""})
 
     from flexarm_bringup.graph import GraphConfig
 
