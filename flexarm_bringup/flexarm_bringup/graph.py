@@ -199,6 +199,10 @@ def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: st
     reports["total_wall_time_s"] = time.monotonic() - t_begin
     if fault is None and summary.get("diverged"):
         fault = "diverged"
+    last = monitor.last_state
+    if fault is None and last is not None and last.status == PlantState.STATUS_FAULT:
+        fault = "plant fault"  # the plant braked the arm: watchdog, withdrawn observer, ...
+        fault_detail = last.reason or None
     if fault is None and any(w.startswith("the recorder") for w in warnings):
         fault = "recorder died"
     if fault is None and summary.get("final_state") is None:

@@ -29,8 +29,9 @@ Faults
     clock, out of order) are refused and counted. No measurement for ``measurement_timeout``
     (realtime): the observer stops commanding (the plant holds or brakes), publishes an
     ObserverState with mode HOLD, logs it, and resynchronises from the next measurement. No
-    plant state or measurement for ``plant_timeout``: the plant is lost; the same, logged as
-    an error.
+    plant state or measurement for ``plant_timeout`` (realtime): the plant is lost; the same,
+    logged as an error. In lockstep a slow plant is only slow (it waits for the observer, and
+    a restarted one comes with a new session).
 ``sample_period`` (s) can change at runtime (:class:`~.sampling.SamplePeriodPolicy`): the next
 sample uses it. Refused: outside ``(0, MAX_SAMPLE_PERIOD]``, below a few times the measured
 update cost, or not discretisable; a period predicted unstable is accepted and the reply and the
@@ -85,6 +86,7 @@ from .sampling import (
     SamplePeriodPolicy,
     check_parameter_changes,
     implausible_tip,
+    reach_band,
 )
 
 #: The node's own parameters (the controller's are :data:`~.config.OBSERVER_SCHEMA`).
@@ -97,8 +99,8 @@ NODE_SCHEMA = Schema([
                   "realtime: no measurement for this long: stop commanding, report, and "
                   "resynchronise from the next", unit="s", bounds=(0.001, 60.0)),
     ParameterSpec("plant_timeout", 1.0,
-                  "no plant state or measurement for this long: the plant is lost (stop "
-                  "commanding, report)", unit="s", bounds=(0.01, 600.0)),
+                  "realtime: no plant state or measurement for this long: the plant is lost "
+                  "(stop commanding, report)", unit="s", bounds=(0.01, 600.0)),
     ParameterSpec("future_stamp_tolerance", 0.02,
                   "realtime: measurements stamped later than the clock by more than this are "
                   "refused", unit="s", bounds=(0.0, 10.0), read_only=True),
@@ -140,6 +142,7 @@ class ObserverNode(Node):
         self._ctl = Controller(self._design, cparams.sample_period)
         self._slide = float(self._design.equilibrium.slide)
         self._reach = float(self._design.length + self._slide)
+        self._reach_band = reach_band(float(self._design.length), self._slide)
 
         self._grid = SampleGrid(
             round(self._ctl.sample_period * 1e9),
@@ -180,7 +183,7 @@ class ObserverNode(Node):
         self._timer = None
         if self._mode == "realtime":
             self._timer = self.create_timer(self._ctl.sample_period, self._on_tick, clock=steady)
-        self.create_timer(WATCHDOG_PERIOD, self._on_watchdog, clock=steady)
+            self.create_timer(WATCHDOG_PERIOD, self._on_watchdog, clock=steady)
         self._closed = False
         if threading.current_thread() is threading.main_thread():
             # rclpy's own handlers invalidate the context at once, before the node could say
@@ -335,7 +338,7 @@ class ObserverNode(Node):
         self._sample(m.tip, m.sequence, stamp_msg, sample.periods, sample.now_ns)
 
     def _plausible(self, tip) -> bool:
-        reason = implausible_tip(tip, self._reach)
+        reason = implausible_tip(tip, self._reach, self._reach_band)
         if reason is None:
             return True
         self._counts["invalid_measurements"] += 1

@@ -192,12 +192,27 @@ class SampleGrid:
         return Sample(m, periods, late, resync, now)
 
 
+def reach_band(length: float, slide: float, deflection_fraction: float | None = None,
+               margin: float = 1.05) -> tuple[float, float]:
+    """The band of :func:`implausible_tip` (multiples of ``length + slide``) for an arm whose
+    plant stops it when the tip deflection exceeds ``deflection_fraction`` times ``length``
+    (default: :class:`flexarm_plant.simulator.DivergenceRule`'s): any tip the plant still
+    integrates lies inside it, so the observer never refuses a measurement the plant publishes
+    before the plant itself calls the arm diverged."""
+    if deflection_fraction is None:
+        from flexarm_plant.simulator import DivergenceRule
+
+        deflection_fraction = DivergenceRule.deflection_fraction
+    reach = length + slide
+    return 0.5, margin * math.hypot(1.0, deflection_fraction * length / reach)
+
+
 def implausible_tip(tip, reach: float, band: tuple[float, float] = (0.5, 1.5)) -> str | None:
     """Why a measured tip position (m) cannot be the arm's, or None.
 
     ``reach`` (m): the beam length plus the slide, the tip's distance from the joints when
     undeflected. A tip outside ``band`` times it (or not finite) is far from anything the arm
-    can reach, even strongly deflected.
+    can reach (:func:`reach_band` gives the band of an arm and its divergence rule).
     """
     try:
         x, y, z = (float(v) for v in tip)

@@ -97,7 +97,8 @@ PLANT_NODE_SCHEMA = Schema([
           "converging runs stay below 720 (Fig 8 at 4-10 ms)", "rad/s^2", (1.0, 1.0e7)),
     _spec("command_watchdog_timeout", 0.0,
           "realtime: no valid command for this long -> the plant brakes and faults; 0 = the "
-          "actuation delay plus 3 sample periods of the ready observer", "s", (0.0, 60.0)),
+          "actuation delay plus 3 sample periods of the ready observer, at least 0.05 s", "s",
+          (0.0, 60.0)),
     _spec("brake_deceleration", 20.0,
           "the safe action: both joints brought to rest with at most this deceleration",
           "rad/s^2", (0.1, 1.0e4)),

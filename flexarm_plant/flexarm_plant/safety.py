@@ -19,11 +19,19 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 
+#: The shortest default watchdog timeout (s). This 2-core VM stalls a process for 10-25 ms a
+#: few times a minute even at SCHED_FIFO priority (a 1 kHz run faulted on an 18 ms stall with
+#: the bare 15 ms rule), while a held command takes 0.39 s (observer stopped) to 0.94 s
+#: (observer killed) to diverge Fig 8 at 4 ms: 50 ms brakes the arm well before either.
+WATCHDOG_FLOOR = 0.05
+
+
 def default_watchdog_timeout(actuation_delay: float, sample_period: float,
-                             periods: float = 3.0) -> float:
+                             periods: float = 3.0, floor: float = WATCHDOG_FLOOR) -> float:
     """The watchdog timeout (s) when none is configured: the actuation delay plus ``periods``
-    sample periods (a command is due every period; its effect comes ``actuation_delay`` late)."""
-    return float(actuation_delay) + periods * float(sample_period)
+    sample periods (a command is due every period; its effect comes ``actuation_delay`` late),
+    and at least ``floor``."""
+    return max(float(actuation_delay) + periods * float(sample_period), float(floor))
 
 
 class CommandWatchdog:

@@ -43,6 +43,7 @@ def read_json(path: Path):
 @pytest.mark.timeout(300)
 def test_cyclone_participant_receives_every_tip_measurement(spawn, ros_env, tmp_path):
     from _cyclone_peer import loopback_config
+    from flexarm_bringup.cases import load_case
     from flexarm_observer.simulation import simulate
 
     config = tmp_path / "cyclonedds.xml"
@@ -85,7 +86,7 @@ def test_cyclone_participant_receives_every_tip_measurement(spawn, ros_env, tmp_
     assert all(b >= a for a, b in zip(got, got[1:]))
 
     # the loop it watched: converged, and equal to its offline twin
-    offline = simulate("fig8", sample_period=dt, duration=duration).summary_dict()
+    offline = simulate(*load_case("fig8"), sample_period=dt, duration=duration).summary_dict()
     assert result["converged"] and offline["converged"] and not result["diverged"]
     for key in ("theta", "phi", "theta_dot", "phi_dot"):
         assert abs(result["final_state"][key] - offline["final_state"][key]) <= 1e-9, key

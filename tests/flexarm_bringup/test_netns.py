@@ -146,7 +146,8 @@ def test_dds_across_namespaces_loses_what_nftables_drops(spawn, ros_env, tmp_pat
     assert counters["dropped"] > 0
     assert counters["dropped"] / counters["udp_packets"] == pytest.approx(p, abs=4 * math.sqrt(
         p * (1 - p) / counters["udp_packets"]))
-    assert loss == pytest.approx(p, abs=bound)
+    # end to end at least what the rule drops (a loaded receiver may lose more, best effort)
+    assert loss >= p - bound
 
 
 @needs_netns

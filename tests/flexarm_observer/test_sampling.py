@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from functools import cache
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -19,6 +20,7 @@ from flexarm_observer.sampling import (
     SamplePeriodPolicy,
     check_parameter_changes,
     implausible_tip,
+    reach_band,
 )
 
 MS = 1_000_000
@@ -218,6 +220,30 @@ def test_implausible_tips():
     assert "reach" in implausible_tip((0.0, 0.0, 0.0), reach)
     assert "finite" in implausible_tip((math.nan, 0.0, 0.0), reach)
     assert implausible_tip("abc", reach) is not None
+
+
+@settings(max_examples=60, deadline=None)
+@given(theta=st.floats(-math.pi, math.pi), phi=st.floats(0.05, math.pi - 0.05),
+       direction=st.floats(0.0, 2 * math.pi), size=st.floats(0.0, 0.999))
+def test_every_tip_the_plant_still_integrates_is_plausible(theta, phi, direction, size):
+    """The observer's reach band holds every tip short of the plant's divergence bound (else a
+    lockstep observer would stop answering a plant that still runs)."""
+    from flexarm_plant.dynamics import ArmDynamics
+    from flexarm_plant.simulator import DivergenceRule
+
+    arm_case, _ = load_case("fig8")
+    model = arm_case.model()
+    slide = float(arm_case.equilibrium().slide)
+    dynamics = ArmDynamics(model, slide)
+    n, length = dynamics.n, float(model.length)
+    z = dynamics.static_state(theta, phi)
+    # a deflection of `size` times the bound, in any direction, with the static shape
+    shape = np.linspace(1.0 / n, 1.0, n) ** 2
+    bound = DivergenceRule.deflection_fraction * length
+    z[4:4 + n] = size * bound * math.cos(direction) * shape
+    z[4 + n:4 + 2 * n] = size * bound * math.sin(direction) * shape
+    tip = dynamics.tip_position(z)
+    assert implausible_tip(tip, length + slide, reach_band(length, slide)) is None
 
 
 @cache

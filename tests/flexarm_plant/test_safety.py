@@ -25,7 +25,9 @@ GRID = 0.001
 
 
 def test_watchdog_expires_once_after_the_timeout_without_a_valid_command():
-    dog = CommandWatchdog(default_watchdog_timeout(0.012, 0.004))
+    assert default_watchdog_timeout(0.012, 0.004) == 0.05  # the floor above the VM's stalls
+    assert default_watchdog_timeout(0.012, 0.02) == pytest.approx(0.072)
+    dog = CommandWatchdog(default_watchdog_timeout(0.012, 0.004, floor=0.0))
     assert dog.timeout == pytest.approx(0.024)
     assert not dog.expired(100.0)  # not armed: never
     dog.arm(1.0)

@@ -17,13 +17,14 @@ EXIT_CODES_HELP = """exit codes:
   0    the run ended at --duration; the summary says whether it converged
   2    a bad option or --param (nothing was started)
   3    the arm diverged (the plant stopped it)
-  4    faulted: the start-up failed or timed out, the wall-clock --timeout was hit, no plant
-       state was received, or the recorder died (the loop went on without it)
+  4    faulted: the plant braked the arm and stopped (its watchdog, a withdrawn observer; the
+       reason is printed), the start-up failed or timed out, the wall-clock --timeout was
+       hit, no plant state was received, or the recorder died (the loop went on without it)
   5    a node died (plant or observer)
   130  interrupted (Ctrl-C or SIGTERM); the nodes were stopped
 The summary is printed in every case; with --json its "fault" field names what went wrong
-(null, "diverged", "plant died", "observer died", "recorder died", "interrupted",
-"start-up failed", "wall-clock timeout", "no plant states received")."""
+(null, "diverged", "plant fault", "plant died", "observer died", "recorder died",
+"interrupted", "start-up failed", "wall-clock timeout", "no plant states received")."""
 
 
 def exit_code(fault: str | None) -> int:
@@ -217,6 +218,7 @@ def cmd_run(args) -> int:
     work_dir = str(result.work_dir) if result.work_dir is not None else None
     extra = {"mode": args.mode, "domain_id": result.domain_id, "work_dir": work_dir,
              "interrupted": result.interrupted, "fault": result.fault,
+             "fault_detail": result.fault_detail,
              "warnings": result.warnings, "bag": args.record, "plot": args.plot,
              "nodes": {k: v for k, v in result.reports.items() if isinstance(v, dict)}}
     if args.json:
