@@ -18,7 +18,6 @@ import math
 from collections import OrderedDict
 from dataclasses import dataclass
 
-
 #: The shortest default watchdog timeout (s). This 2-core VM stalls a process for 10-25 ms a
 #: few times a minute even at SCHED_FIFO priority (a 1 kHz run faulted on an 18 ms stall with
 #: the bare 15 ms rule), while a held command takes 0.39 s (observer stopped) to 0.94 s
