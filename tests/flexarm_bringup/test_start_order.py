@@ -38,9 +38,9 @@ def _executable(package: str, name: str) -> str:
 def _ros_args(parameters: list, tmp_path: Path, node: str) -> list[str]:
     """What launch_ros passes for ``parameters``: files as they are, dicts as a params file."""
     args = ["--ros-args"]
-    for entry in parameters:
+    for index, entry in enumerate(parameters):
         if isinstance(entry, dict):
-            path = tmp_path / f"{node}-overrides.yaml"
+            path = tmp_path / f"{node}-parameters-{index}.yaml"
             path.write_text(yaml.safe_dump({f"/**/{node}": {"ros__parameters": entry}}))
             entry = str(path)
         args += ["--params-file", entry]
@@ -91,7 +91,8 @@ def _offline_final_state(sample_period: float, duration: float) -> dict:
 def test_lockstep_in_any_start_order_ends_as_offline(order, spawn, tmp_path):
     """The launch file's lockstep parameter set; the nodes started one after the other (with a
     pause long enough for the first to be spinning) or at once."""
-    _, nodes = launch({"case": "fig8", "mode": "lockstep", "duration": str(DURATION)})
+    _, nodes = launch({"case": "fig8", "mode": "lockstep", "sample_period": "0.004",
+                       "duration": str(DURATION)})
     first, second = (("observer", "plant") if order == "observer first"
                      else ("plant", "observer"))
     a = _start(spawn, tmp_path, nodes, first)
@@ -119,7 +120,8 @@ def test_realtime_with_the_launch_parameters_settles(order, spawn, tmp_path, ros
     """The launch file's realtime defaults (delay_compensated, 12 ms actuation delay), recorded
     by the recorder started first, then the nodes in the given order; judged with the run's own
     offline twin."""
-    _, nodes = launch({"case": "fig8", "mode": "realtime", "duration": str(REALTIME_DURATION)})
+    _, nodes = launch({"case": "fig8", "mode": "realtime", "sample_period": "0.004",
+                       "duration": str(REALTIME_DURATION)})
     bag = tmp_path / "bag"
     ready = tmp_path / "recorder-ready.json"
     # what `flexarm run` stores too: the twin needs the loop the nodes ran
