@@ -25,7 +25,8 @@ Commands
     Every command yields exactly one :class:`ActuationReport` (applied, late, clamped or
     dropped with the reason): another session's ("foreign session"), one arriving while not
     running, one answering no measurement this plant published, a malformed one (non-finite
-    accelerations, wrong slide, bad sample period in lockstep), one due outside
+    accelerations, wrong slide, in lockstep a sample period outside
+    ``[MIN_SAMPLE_PERIOD, MAX_SAMPLE_PERIOD]``), one due outside
     ``[now - watchdog timeout, now + actuation_delay + command_due_margin]`` (realtime).
     Accelerations beyond ``joint_acceleration_limit`` are clamped.
 """
@@ -62,6 +63,18 @@ FALLBACK_SAMPLE_PERIOD = 0.01
 #: The first command after a start may take this long (s; at least the watchdog timeout):
 #: the observer's first sample includes its first-call costs.
 FIRST_COMMAND_GRACE = 0.5
+#: The plausible sample periods (s; the observer's own bounds lie inside). A lockstep command
+#: asking for an advance outside is dropped ("sample period") and the last valid one held, so
+#: that no command makes the plant integrate for hours or below its clock's resolution; in
+#: realtime a period outside does not change the watchdog timeout.
+MIN_SAMPLE_PERIOD, MAX_SAMPLE_PERIOD = 1e-6, 1.0
+
+
+def plausible_period(period: float) -> bool:
+    """A sample period (s) in ``[MIN_SAMPLE_PERIOD, MAX_SAMPLE_PERIOD]``."""
+    return math.isfinite(period) and MIN_SAMPLE_PERIOD <= period <= MAX_SAMPLE_PERIOD
+
+
 #: Published measurements remembered (sequence -> stamp, plant time) to place commands.
 MEASUREMENT_MEMORY = 4096
 #: Outcomes of an :class:`ActuationReport` (``ActuationEvent.OUTCOME_*`` by name).
@@ -390,7 +403,7 @@ class PlantSupervisor:
         if self.config.command_watchdog_timeout > 0.0:
             return self.config.command_watchdog_timeout
         period = self.observer.sample_period if self.observer is not None else 0.0
-        if not (math.isfinite(period) and period > 0.0):
+        if not plausible_period(period):
             period = FALLBACK_SAMPLE_PERIOD
         return default_watchdog_timeout(self.config.actuation_delay, period)
 
@@ -423,7 +436,7 @@ class PlantSupervisor:
         sim = self.sim
         reason = self._malformed(cmd)
         dt = cmd.sample_period
-        if reason is None and not (math.isfinite(dt) and dt > 0.0):
+        if reason is None and not plausible_period(dt):
             reason = "sample period"
         if reason is None:
             screened = self.limits.screen((cmd.theta_acceleration, cmd.phi_acceleration),
@@ -499,7 +512,7 @@ class PlantSupervisor:
         self.watchdog.feed(arrival)
         if self.config.command_watchdog_timeout <= 0.0:  # follows the sample period in force
             period = cmd.sample_period
-            if math.isfinite(period) and period > 0.0:
+            if plausible_period(period):
                 self.watchdog.timeout = default_watchdog_timeout(self.config.actuation_delay,
                                                                  period)
         sim.submit(screened.u, sample_time, arrival_time=arrival, sequence=cmd.sequence,

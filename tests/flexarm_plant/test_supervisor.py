@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from flexarm_plant.case import arm_case_from_parameters
 from flexarm_plant.integrator import PlantIntegrator, accuracy_step
@@ -377,3 +381,95 @@ def test_status_codes_match_the_message():
     for status in Status:
         assert getattr(messages.PlantState, f"STATUS_{status.name}") == status
 
+
+
+def test_lockstep_refuses_an_implausible_sample_period_and_realtime_keeps_its_watchdog():
+    rig = Rig(timing_mode="lockstep")
+    rig.start()
+    rig.send(rig.answer((1.0, 1.0), dt=0.01))
+    rig.send(rig.answer((1.0, 1.0), dt=1e300))  # would integrate for ages: held instead
+    assert rig.core.sim.t == pytest.approx(0.02)
+    assert rig.core.drop_reasons == {"sample period": 1}
+    rig = Rig(timing_mode="realtime", actuation_delay=0.004)
+    rig.start()
+    _run(rig, 2)
+    rig.send(rig.answer((0.0, 0.0), dt=1e300))
+    assert rig.core.watchdog.timeout == pytest.approx(0.034)  # not stretched to 3e300 s
+
+
+# -- fuzz: any command stream
+SESSION = 101
+uint64 = st.integers(0, 2**64 - 1)
+anything = st.floats(allow_nan=True, allow_infinity=True)
+acceleration = st.one_of(st.floats(-10.0, 10.0), anything)
+
+
+@st.composite
+def command_streams(draw):
+    """Actions: (wall-clock advance ns, command factory taking the published measurements)."""
+    actions = []
+    for _ in range(draw(st.integers(1, 25))):
+        advance = draw(st.one_of(st.integers(0, 2 * MS), st.integers(0, 60 * MS)))
+        session = draw(st.one_of(st.just(SESSION), uint64))
+        sequence = draw(uint64)
+        pick = draw(st.one_of(st.integers(0, 5), st.none()))  # None: a forged measurement
+        forged = (draw(uint64), (draw(st.integers(-2**31, 2**31 - 1)),
+                                 draw(st.integers(0, 2**32 - 1))))
+        u = (draw(acceleration), draw(acceleration))
+        slide = draw(st.one_of(st.none(), anything))  # None: the arm's slide
+        dt = draw(st.one_of(st.sampled_from([0.004, 0.01]), anything))
+        actions.append((advance, session, sequence, pick, forged, u, slide, dt))
+    return actions
+
+
+def _fuzz(mode: str, actions) -> None:
+    rig = Rig(sessions=[SESSION, SESSION + 1], timing_mode=mode, actuation_delay=0.004,
+              joint_acceleration_limit=50.0)
+    core, port = rig.core, rig.port
+    rig.start()
+    sent = []
+    for advance, session, sequence, pick, forged, u, slide, dt in actions:
+        core.step(rig.clock.advance(advance))
+        published = port.measurements
+        if pick is not None:
+            m = published[-1 - pick % len(published)]
+            measurement = (m.sequence, divmod(m.stamp_ns, 10**9))
+        else:
+            measurement = forged
+        cmd = Command(session, sequence, measurement[0], measurement[1], u[0], u[1],
+                      core.slide if slide is None else slide, dt)
+        sent.append(cmd)
+        core.command(cmd, rig.clock.now_ns)
+        assert np.all(np.isfinite(core.sim.z)) and all(math.isfinite(v) for v in core.sim.u)
+        assert all(abs(v) <= 50.0 for v in core.sim.u) or core.sim.braking is not None
+    for _ in range(20):  # every queued command falls due (or is dropped by a fault)
+        core.step(rig.clock.advance(MS))
+    published = {(m.sequence, m.stamp_ns) for m in port.measurements}
+    for cmd in sent:
+        events = [e for e in port.events if e.command is cmd]
+        assert len(events) == 1, (cmd, events)
+        event = events[0]
+        assert all(math.isfinite(v) for v in event.u)
+        if event.outcome != DROPPED:  # applied: only a plausible command of this session
+            assert cmd.session == SESSION
+            assert (cmd.measurement_sequence, cmd.measurement_stamp_ns) in published
+            assert math.isfinite(cmd.theta_acceleration) and math.isfinite(cmd.phi_acceleration)
+            assert abs(cmd.slide - core.slide) <= core.config.slide_tolerance_m
+            assert all(abs(v) <= 50.0 for v in event.u)
+            assert (event.outcome == CLAMPED) == (
+                max(abs(cmd.theta_acceleration), abs(cmd.phi_acceleration)) > 50.0)
+            if mode == "lockstep":
+                assert 1e-6 <= cmd.sample_period <= 1.0
+    assert len(port.events) == len(sent)
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(command_streams())
+def test_fuzz_lockstep_command_screening(actions):
+    _fuzz("lockstep", actions)
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(command_streams())
+def test_fuzz_realtime_command_screening(actions):
+    _fuzz("realtime", actions)
