@@ -73,6 +73,7 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, PointStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 from rclpy.timer import Timer
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -102,6 +103,7 @@ from .ros_support import (
     doubles,
     run_node,
     time_msg,
+    with_deadline,
 )
 from .schema import ParameterError
 from .simulator import APPLIED, LATE
@@ -155,9 +157,16 @@ class PlantNode(Node):
         self._state_seq = 0
         self.add_on_set_parameters_callback(self._on_set_parameters)
         mode = config.timing_mode
+        # calls neither its port nor its links before the first input
+        self.core = core = PlantSupervisor(
+            arm_case_from_parameters(arm_parameters(values)), config, self, self._links)
 
-        qos = control_qos(mode)
-        self._tip_pub = self.create_publisher(TipMeasurement, "tip_measurement", qos)
+        qos, events = control_qos(mode), None
+        if core.measurement_deadline is not None:  # a second signal of a stalled loop
+            qos = with_deadline(qos, core.measurement_deadline)
+            events = PublisherEventCallbacks(deadline=self._on_deadline_missed)
+        self._tip_pub = self.create_publisher(TipMeasurement, "tip_measurement", qos,
+                                              event_callbacks=events)
         self._state_pub = self.create_publisher(PlantState, "plant_state", STATE_QOS)
         self._actuation_pub = self.create_publisher(ActuationEvent, "actuation", STATE_QOS)
         self._joint_pub = self.create_publisher(JointState, "joint_states", MIRROR_QOS)
@@ -185,8 +194,6 @@ class PlantNode(Node):
         self._start_timer: Timer | None = None
         self._resend_timer: Timer | None = None
         self._step_timer: Timer | None = None
-        self.core = core = PlantSupervisor(
-            arm_case_from_parameters(arm_parameters(values)), config, self, self._links)
         self._case = core.case
         self._markers = self._make_markers()
         self.create_service(Reset, "~/reset", self._on_reset)
@@ -237,6 +244,10 @@ class PlantNode(Node):
                                   _stamp(msg.measurement_stamp), msg.theta_acceleration,
                                   msg.phi_acceleration, msg.slide, msg.sample_period,
                                   _stamp(msg.header.stamp)), received)
+
+    @_quiet_at_shutdown
+    def _on_deadline_missed(self, info) -> None:
+        self.core.measurement_deadline_missed(info.total_count_change)
 
     @_quiet_at_shutdown
     def _poll_start(self) -> None:

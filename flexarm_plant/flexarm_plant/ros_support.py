@@ -8,6 +8,7 @@ spin loop with SCHED_FIFO while spinning, and the ``main`` of a node executable
 from __future__ import annotations
 
 import array
+import copy
 import gc
 import json
 import os
@@ -19,6 +20,7 @@ import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -78,6 +80,17 @@ def control_qos(mode: str, subscription: bool = False) -> QoSProfile:
     if mode == "lockstep":
         return LOCKSTEP_CONTROL_QOS
     return REALTIME_SUBSCRIPTION_QOS if subscription else REALTIME_CONTROL_QOS
+
+
+def with_deadline(profile: QoSProfile, seconds: float) -> QoSProfile:
+    """A copy of ``profile`` with a DDS deadline of ``seconds``: offered by a publisher (it
+    promises a sample at least that often; a gap fires its offered-deadline-missed event) or
+    requested by a subscription. A subscription's requested deadline must be at least its
+    publishers' offered one, or they do not match: so only publishers offer one here, and
+    subscriptions keep the default (no deadline), compatible with any offer."""
+    out = copy.copy(profile)
+    out.deadline = Duration(nanoseconds=int(round(float(seconds) * 1e9)))
+    return out
 
 
 # -- parameter helpers

@@ -75,6 +75,9 @@ def plausible_period(period: float) -> bool:
     return math.isfinite(period) and MIN_SAMPLE_PERIOD <= period <= MAX_SAMPLE_PERIOD
 
 
+#: The realtime measurement publication's DDS deadline, in measurement periods: a second
+#: signal (counted) of a stalled plant loop beside the command watchdog.
+DEADLINE_PERIODS = 3
 #: Published measurements remembered (sequence -> stamp, plant time) to place commands.
 MEASUREMENT_MEMORY = 4096
 #: Outcomes of an :class:`ActuationReport` (``ActuationEvent.OUTCOME_*`` by name).
@@ -307,7 +310,7 @@ class PlantSupervisor:
                        "foreign_commands": 0, "resent_measurements": 0, "measurements": 0,
                        "clamped_commands": 0, "faults": 0, "rearms": 0,
                        "resets": 0, "late_steps": 0, "max_catch_up_steps": 0, "overruns": 0,
-                       "skipped_steps": 0}
+                       "skipped_steps": 0, "missed_measurement_deadlines": 0}
         self.drop_reasons: dict[str, int] = {}
         self._wall_start = 0.0
         self._wall_end = 0.0
@@ -587,6 +590,24 @@ class PlantSupervisor:
             if self.stop_time > 0.0 and sim.t >= self.stop_time - 0.5e-9 * grid:
                 self._finish()
                 return
+
+    @property
+    def measurement_deadline(self) -> float | None:
+        """Realtime: the deadline (s) the measurement publication offers; lockstep: None."""
+        if self.stepper is None:
+            return None
+        return DEADLINE_PERIODS * self._measurement_every * self.step_ns * 1e-9
+
+    def measurement_deadline_missed(self, count: int) -> None:
+        """The measurement publication missed its DDS deadline ``count`` more times (counted
+        while running: waiting, a fault or a hold publish none by design)."""
+        if self.status != Status.RUNNING or count <= 0:
+            return
+        if self.counts["missed_measurement_deadlines"] == 0:
+            self.port.log("warning",
+                          f"tip_measurement missed its {self.measurement_deadline:g} s deadline "
+                          f"at t = {self.sim.t:.4f} s (the plant's loop stalled); counting")
+        self.counts["missed_measurement_deadlines"] += int(count)
 
     # -- outcomes
     def _diverged(self) -> None:

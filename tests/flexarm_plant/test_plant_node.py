@@ -599,3 +599,34 @@ def test_realtime_divergence_brakes_and_a_withdrawn_observer_faults(spawn, rclpy
     assert report["faults"] == 2 and report["resets"] == 1
     assert report["divergence"] is None  # the reset started a clean session
     assert report["status"] == "fault" and "withdrew" in report["fault"]["reason"]
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_realtime_stall_of_the_plant_counts_missed_measurement_deadlines(spawn, rclpy_context,
+                                                                         tmp_path):
+    """The plant process stopped for 0.3 s (a VM stall): its measurements miss their DDS
+    deadline (3 measurement periods), which the plant counts; the watchdog does not take its
+    own stall for a silent observer."""
+    import os
+    import signal
+
+    child = _start_plant(spawn, tmp_path, timing_mode="realtime", command_watchdog_timeout=5.0)
+    h = Harness(rclpy_context, "realtime")
+    try:
+        tips = h.received["tip"]
+        h.spin_until(lambda: len(tips) > 50, 60.0, child)
+        os.kill(child.proc.pid, signal.SIGSTOP)
+        try:
+            time.sleep(0.3)
+        finally:
+            os.kill(child.proc.pid, signal.SIGCONT)
+        count = len(tips)
+        h.spin_until(lambda: len(tips) > count + 50, 20.0, child)
+    finally:
+        h.close()
+    assert child.stop() == 0, child.output()
+    report = _report(child)
+    assert report["status"] == "running"
+    assert report["missed_measurement_deadlines"] >= 1
+    assert "missed its 0.003 s deadline" in child.output()

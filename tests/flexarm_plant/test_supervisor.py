@@ -473,3 +473,16 @@ def test_fuzz_lockstep_command_screening(actions):
 @given(command_streams())
 def test_fuzz_realtime_command_screening(actions):
     _fuzz("realtime", actions)
+
+
+def test_missed_measurement_deadlines_are_counted_while_running():
+    rig = Rig(timing_mode="realtime", measurement_rate_hz=500.0)
+    assert rig.core.measurement_deadline == pytest.approx(3 * 0.002)
+    assert Rig(timing_mode="lockstep").core.measurement_deadline is None
+    rig.core.measurement_deadline_missed(2)  # waiting: no measurement is due
+    assert rig.core.counts["missed_measurement_deadlines"] == 0
+    rig.start()
+    rig.core.measurement_deadline_missed(3)
+    rig.core.measurement_deadline_missed(1)
+    assert rig.core.report()["missed_measurement_deadlines"] == 4
+    assert sum("missed its 0.006 s deadline" in text for _, text in rig.port.logs) == 1
