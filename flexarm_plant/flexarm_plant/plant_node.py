@@ -35,7 +35,9 @@ Safety (realtime; :mod:`.safety`)
     ``joint_acceleration_limit`` are clamped (outcome CLAMPED); a command must answer a
     measurement this plant published, and its due time must lie within
     [now - watchdog timeout, now + actuation_delay + command_due_margin]. The run resumes only
-    through ``~/rearm`` and then a ready observer of the new session.
+    through ``~/rearm`` and then a ready observer of the new session. A second signal: the
+    ``tip_measurement`` publication offers a DDS deadline of 3 measurement periods; each miss
+    while running is counted (``missed_measurement_deadlines``), the first one logged.
 Services
     ``~/reset`` (flexarm_interfaces/srv/Reset): back to the initial state at t = 0 with a new
     session, status WAITING (the observer re-synchronises).
@@ -92,6 +94,15 @@ from flexarm_interfaces.srv import Reset
 
 from .case import arm_case_from_parameters
 from .parameters import LIVE_PARAMETERS, PLANT_SCHEMA, PlantConfig, arm_parameters
+from .plant_io import (
+    CLAMPED,
+    ActuationReport,
+    Command,
+    Links,
+    Measurement,
+    Ready,
+    StateReport,
+)
 from .ros_support import (
     CLOCK_QOS,
     FRAME_ID,
@@ -107,16 +118,7 @@ from .ros_support import (
 )
 from .schema import ParameterError
 from .simulator import APPLIED, LATE
-from .supervisor import (
-    CLAMPED,
-    ActuationReport,
-    Command,
-    Links,
-    Measurement,
-    PlantSupervisor,
-    Ready,
-    StateReport,
-)
+from .supervisor import PlantSupervisor
 
 STEADY = ClockType.STEADY_TIME
 OUTCOMES = {APPLIED: ActuationEvent.OUTCOME_APPLIED, LATE: ActuationEvent.OUTCOME_LATE,

@@ -11,7 +11,8 @@ are plain values: :meth:`~PlantSupervisor.ready` (an observer's :class:`Ready`),
 :meth:`~PlantSupervisor.resend`, :meth:`~PlantSupervisor.reset`,
 :meth:`~PlantSupervisor.rearm`. Its outputs go, as they happen, to a :class:`PlantPort`
 (the node, or a test's recorder): :class:`Measurement`, :class:`StateReport` and
-:class:`ActuationReport` records, ``/clock`` stamps, log lines and the timers to run.
+:class:`ActuationReport` records (:mod:`.plant_io`), ``/clock`` stamps, log lines and the
+timers to run.
 
 Run states (:class:`Status`, the values of ``PlantState.STATUS_*``)
     WAITING (t = 0, or at rest after a re-arm) until an observer is ready for this session, the
@@ -37,9 +38,6 @@ import math
 import secrets
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from enum import IntEnum
-from typing import Protocol
 
 import numpy as np
 
@@ -48,6 +46,19 @@ from .case import ArmCase
 from .dynamics import ArmDynamics
 from .integrator import accuracy_step
 from .parameters import PlantConfig
+from .plant_io import (
+    CLAMPED,
+    DROPPED,
+    STATUS_NAMES,
+    ActuationReport,
+    Command,
+    Links,
+    Measurement,
+    PlantPort,
+    Ready,
+    StateReport,
+    Status,
+)
 from .realtime import RealtimeStepper
 from .safety import (
     CommandWatchdog,
@@ -80,134 +91,11 @@ def plausible_period(period: float) -> bool:
 DEADLINE_PERIODS = 3
 #: Published measurements remembered (sequence -> stamp, plant time) to place commands.
 MEASUREMENT_MEMORY = 4096
-#: Outcomes of an :class:`ActuationReport` (``ActuationEvent.OUTCOME_*`` by name).
-CLAMPED = "clamped"
-DROPPED = "dropped"
-
-
-class Status(IntEnum):
-    """The plant's run state (the values of ``PlantState.STATUS_*``)."""
-
-    RUNNING = 0
-    DIVERGED = 1
-    HOLD = 2
-    WAITING = 3
-    FAULT = 4
-
-
-STATUS_NAMES = {status: status.name.lower() for status in Status}
 
 
 def new_session() -> int:
     """A random non-zero uint64 session token."""
     return secrets.randbits(64) or 1
-
-
-@dataclass(frozen=True)
-class Ready:
-    """An observer's ``ObserverReady``: it synchronised to plant state ``plant_state_sequence``
-    at plant time ``plant_time`` (s) and runs with ``sample_period`` (s)."""
-
-    session: int
-    ready: bool = True
-    plant_state_sequence: int = 0
-    plant_time: float = 0.0
-    sample_period: float = 0.0
-    loop_variant: str = ""
-
-
-@dataclass(frozen=True)
-class Command:
-    """A ``JointCommand`` as plain values; stamps as ``(sec, nanosec)`` as they came."""
-
-    session: int
-    sequence: int
-    measurement_sequence: int
-    measurement_stamp: tuple[int, int]
-    theta_acceleration: float
-    phi_acceleration: float
-    slide: float
-    sample_period: float
-    stamp: tuple[int, int] = (0, 0)
-
-    @property
-    def measurement_stamp_ns(self) -> int:
-        return self.measurement_stamp[0] * 1_000_000_000 + self.measurement_stamp[1]
-
-
-@dataclass(frozen=True)
-class Links:
-    """What the plant's graph looks like: subscribers of its measurements, publishers of
-    commands, subscribers of its state."""
-
-    tip_subscribers: int = 0
-    command_publishers: int = 0
-    state_subscribers: int = 0
-
-
-@dataclass(frozen=True)
-class Measurement:
-    """A tip measurement to publish: ``sequence``, plant-clock ``stamp_ns``, tip (m)."""
-
-    sequence: int
-    stamp_ns: int
-    tip: np.ndarray
-
-
-@dataclass(frozen=True)
-class StateReport:
-    """A ``PlantState`` to publish (``z``: the full state, read at once; SI units)."""
-
-    stamp_ns: int
-    session: int
-    time: float
-    z: np.ndarray
-    u: tuple[float, float]
-    tip: np.ndarray
-    status: Status
-    reason: str
-    command: Command | None
-    command_received_ns: int
-
-
-@dataclass(frozen=True)
-class ActuationReport:
-    """An ``ActuationEvent``: what became of one received command.
-
-    ``stamp_ns``: plant-clock instant it took effect or was dropped; ``received_ns``: its
-    arrival (realtime: wall clock; lockstep: the plant clock); ``u`` (rad/s^2): as applied (the
-    command in force for a dropped one); ``outcome``: applied, late, clamped or dropped.
-    """
-
-    command: Command | None
-    session: int
-    stamp_ns: int
-    received_ns: int
-    u: tuple[float, float]
-    outcome: str
-    reason: str
-
-
-class PlantPort(Protocol):
-    """Where a :class:`PlantSupervisor`'s outputs go, in the order they happen."""
-
-    def measurement(self, m: Measurement) -> None: ...
-
-    def clock(self, stamp_ns: int) -> None: ...
-
-    def state(self, s: StateReport) -> None: ...
-
-    def event(self, e: ActuationReport) -> None: ...
-
-    def mirrors(self, force: bool) -> None: ...
-
-    def log(self, level: str, text: str) -> None:
-        """``level``: "info", "warning" or "error"."""
-
-    def schedule(self, timer: str, on: bool) -> None:
-        """Run or stop a timer: "start" (polls :meth:`PlantSupervisor.poll_start`), "steps"
-        (realtime: :meth:`PlantSupervisor.step` every grid step; started before the grid's
-        epoch is taken) or "resend" (lockstep: :meth:`PlantSupervisor.resend`)."""
 
 
 class PlantSupervisor:

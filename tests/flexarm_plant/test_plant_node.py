@@ -601,32 +601,33 @@ def test_realtime_divergence_brakes_and_a_withdrawn_observer_faults(spawn, rclpy
     assert report["status"] == "fault" and "withdrew" in report["fault"]["reason"]
 
 
+
 @pytest.mark.integration
 @pytest.mark.timeout(120)
-def test_realtime_stall_of_the_plant_counts_missed_measurement_deadlines(spawn, rclpy_context,
-                                                                         tmp_path):
-    """The plant process stopped for 0.3 s (a VM stall): its measurements miss their DDS
-    deadline (3 measurement periods), which the plant counts; the watchdog does not take its
+def test_a_stalled_plant_loop_counts_missed_measurement_deadlines(rclpy_context):
+    """The plant node in this process, its executor held for 0.1 s while the DDS threads run
+    on (a long callback, a GC pause): the tip_measurement publication misses its DDS deadline
+    (3 measurement periods) and the plant counts it. The watchdog does not take the plant's
     own stall for a silent observer."""
-    import os
-    import signal
+    from rclpy.parameter import Parameter
 
-    child = _start_plant(spawn, tmp_path, timing_mode="realtime", command_watchdog_timeout=5.0)
+    from flexarm_plant.plant_node import PlantNode
+
+    overrides = [Parameter("timing_mode", value="realtime"),
+                 Parameter("command_watchdog_timeout", value=5.0)]
+    plant = PlantNode(context=rclpy_context, parameter_overrides=overrides)
     h = Harness(rclpy_context, "realtime")
+    h.executor.add_node(plant)
     try:
         tips = h.received["tip"]
-        h.spin_until(lambda: len(tips) > 50, 60.0, child)
-        os.kill(child.proc.pid, signal.SIGSTOP)
-        try:
-            time.sleep(0.3)
-        finally:
-            os.kill(child.proc.pid, signal.SIGCONT)
+        h.spin_until(lambda: len(tips) > 50, 60.0)
+        before = plant.core.counts["missed_measurement_deadlines"]
+        time.sleep(0.1)  # nothing of this process spins: no measurement goes out
         count = len(tips)
-        h.spin_until(lambda: len(tips) > count + 50, 20.0, child)
+        h.spin_until(lambda: len(tips) > count + 50, 20.0)
+        report = plant.report()
     finally:
         h.close()
-    assert child.stop() == 0, child.output()
-    report = _report(child)
+        plant.destroy_node()
     assert report["status"] == "running"
-    assert report["missed_measurement_deadlines"] >= 1
-    assert "missed its 0.003 s deadline" in child.output()
+    assert report["missed_measurement_deadlines"] > before

@@ -12,15 +12,8 @@ from hypothesis import strategies as st
 from flexarm_plant.case import arm_case_from_parameters
 from flexarm_plant.integrator import PlantIntegrator, accuracy_step
 from flexarm_plant.parameters import PlantConfig
-from flexarm_plant.supervisor import (
-    CLAMPED,
-    DROPPED,
-    Command,
-    Links,
-    PlantSupervisor,
-    Ready,
-    Status,
-)
+from flexarm_plant.plant_io import CLAMPED, DROPPED, Command, Links, Ready, Status
+from flexarm_plant.supervisor import PlantSupervisor
 
 CASE = arm_case_from_parameters({})
 MATCHED = Links(tip_subscribers=1, command_publishers=1, state_subscribers=1)
