@@ -599,3 +599,35 @@ def test_realtime_divergence_brakes_and_a_withdrawn_observer_faults(spawn, rclpy
     assert report["faults"] == 2 and report["resets"] == 1
     assert report["divergence"] is None  # the reset started a clean session
     assert report["status"] == "fault" and "withdrew" in report["fault"]["reason"]
+
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_a_stalled_plant_loop_counts_missed_measurement_deadlines(rclpy_context):
+    """The plant node in this process, its executor held for 0.1 s while the DDS threads run
+    on (a long callback, a GC pause): the tip_measurement publication misses its DDS deadline
+    (3 measurement periods) and the plant counts it. The watchdog does not take the plant's
+    own stall for a silent observer."""
+    from rclpy.parameter import Parameter
+
+    from flexarm_plant.plant_node import PlantNode
+
+    overrides = [Parameter("timing_mode", value="realtime"),
+                 Parameter("command_watchdog_timeout", value=5.0)]
+    plant = PlantNode(context=rclpy_context, parameter_overrides=overrides)
+    h = Harness(rclpy_context, "realtime")
+    h.executor.add_node(plant)
+    try:
+        tips = h.received["tip"]
+        h.spin_until(lambda: len(tips) > 50, 60.0)
+        before = plant.core.counts["missed_measurement_deadlines"]
+        time.sleep(0.1)  # nothing of this process spins: no measurement goes out
+        count = len(tips)
+        h.spin_until(lambda: len(tips) > count + 50, 20.0)
+        report = plant.report()
+    finally:
+        h.close()
+        plant.destroy_node()
+    assert report["status"] == "running"
+    assert report["missed_measurement_deadlines"] > before
