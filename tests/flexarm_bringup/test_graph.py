@@ -302,6 +302,22 @@ def _replay(bag, env) -> dict:
     return json.loads(proc.stdout)
 
 
+def _braked_by_the_watchdog(code: int, run: dict) -> bool:
+    """True when a VM stall longer than the plant's watchdog timeout (>= 50 ms) stopped the
+    commands and the plant braked the arm: then the run must say so (exit 4, the reason) and
+    the arm must be at rest. Such a run has no twin to compare with."""
+    if run["fault"] != "plant fault":
+        return False
+    plant = run["nodes"]["plant"]
+    print(f"\nthe plant braked: {run['fault_detail']} (stale commands "
+          f"{plant['stale_commands']}, late {plant['late_commands']})")
+    assert code == 4 and run["fault_detail"].startswith("watchdog"), run
+    assert plant["status"] == "fault"
+    final = plant["final_state"]
+    assert final["theta_dot"] == 0.0 and final["phi_dot"] == 0.0  # braked to rest
+    return True
+
+
 def _well_formed(run: dict) -> None:
     """What a realtime run's summary must carry whatever the VM did: its timing, counted."""
     for key in ("latency_p50_s", "latency_p99_s", "period_p50_s", "period_p99_s",
@@ -326,8 +342,10 @@ def test_realtime_converges_like_its_offline_twin(spawn, ros_env, tmp_path):
     child = _realtime_fig8(spawn, tmp_path, duration, dt, record=bag)
     code = child.wait(timeout=200)
     run = _run_json(child)
-    assert code == (0 if not run["diverged"] else 3), child.output()
     _well_formed(run)
+    if _braked_by_the_watchdog(code, run):
+        return
+    assert code == (0 if not run["diverged"] else 3), child.output()
     assert run["period_p50_s"] == pytest.approx(dt, rel=0.05)
     result = _replay(bag, ros_env)
     twin = result["twin"]
@@ -357,8 +375,12 @@ def test_sample_period_beyond_critical_diverges_and_the_plant_stops(
         assert switched.returncode == 0, switched.stderr
     finally:
         clock.close()
-    assert child.wait(timeout=120) == 3, child.output()  # exit code of a diverged run
+    code = child.wait(timeout=120)
     run = _run_json(child)
+    assert run["nodes"]["observer"]["sample_period_changes"] == 1
+    if _braked_by_the_watchdog(code, run):
+        return  # the new parameter client's discovery can stall the loop (docs/network.md)
+    assert code == 3, child.output()  # exit code of a diverged run
     assert run["diverged"] and not run["converged"] and run["fault"] == "diverged"
     plant = run["nodes"]["plant"]
     assert plant["status"] == "diverged" and plant["divergence"]["time_s"] > 3.0
@@ -388,6 +410,8 @@ def test_switching_back_in_time_recovers(spawn, ros_env, rclpy_context, tmp_path
     run = _run_json(child)
     _well_formed(run)
     assert run["nodes"]["observer"]["sample_period_changes"] == 2
+    if _braked_by_the_watchdog(code, run):
+        return
     timing_faults = run["late_samples"] + run["missed_samples"]
     assert (code == 0 and run["converged"]) or timing_faults > 0, (switched_at, back_at, run)
 

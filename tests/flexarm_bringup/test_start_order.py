@@ -147,7 +147,12 @@ def test_realtime_with_the_launch_parameters_settles(order, spawn, tmp_path, ros
     observer.stop()
     recorder.stop()
     report = _report(plant)
-    assert report["status"] in ("hold", "diverged", "fault"), report
+    if report["status"] == "fault":  # a VM stall beyond the watchdog timeout: braked to rest
+        assert report["fault"]["reason"].startswith("watchdog"), report
+        final = report["final_state"]
+        assert final["theta_dot"] == 0.0 and final["phi_dot"] == 0.0
+        return
+    assert report["status"] in ("hold", "diverged"), report
     replay = subprocess.run(
         [sys.executable, "-m", "flexarm_bringup.cli", "replay", str(bag), "--json"],
         env=ros_env, capture_output=True, text=True, timeout=240)
