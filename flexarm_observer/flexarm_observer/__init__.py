@@ -6,9 +6,9 @@ Pure Python (numpy, scipy, mpmath). Modules:
   case file;
 * :mod:`.linear_model` - the linear part, remainders and measurement of eqs (37)-(62);
 * :mod:`.poles` - desired poles (eqs 72-76) and Bass-Gura gains (eqs 77-81) in extended precision;
-* :mod:`.controller` - :class:`~.controller.ControllerDesign`, the sampled
-  :class:`~.controller.Controller` (the object the ROS observer node wraps) and the
-  continuous :class:`~.controller.UnifiedLoop`;
+* :mod:`.controller` - :class:`~.controller.ControllerDesign` and the sampled
+  :class:`~.controller.Controller` (the object the ROS observer node wraps);
+* :mod:`.unified` - the continuous closed loop :class:`~.unified.UnifiedLoop` (offline);
 * :mod:`.simulation` - the offline closed loop (plant + controller) and its outputs;
 * :mod:`.stability` - the linearised sampled loop and the critical sample period.
 

@@ -7,10 +7,10 @@ rounding): for each sample ``k``::
     z = integrator.advance(z, (out.theta_acceleration, out.phi_acceleration), dt)
 
 with :class:`flexarm_plant.integrator.PlantIntegrator` at ``max_step = min(dt, accuracy step)``
-(:func:`~.controller.accuracy_step`: 2.5 ms Fig 6, 5 ms Figs 7-9, 10 ms Fig 10; with ``u`` held
-the plant's tip is then within 1e-5 m of a 16-times finer integration, e.g. Fig 8 at 4 ms:
-9e-6 m, Fig 10 at 10 ms: 2e-7 m). The unified (continuous) loop is
-:class:`~.controller.UnifiedLoop` at :func:`~.controller.unified_step` (half the accuracy step).
+(:func:`~flexarm_plant.integrator.accuracy_step`: 2.5 ms Fig 6, 5 ms Figs 7-9, 10 ms Fig 10;
+with ``u`` held the plant's tip is then within 1e-5 m of a 16-times finer integration, e.g.
+Fig 8 at 4 ms: 9e-6 m, Fig 10 at 10 ms: 2e-7 m). The unified (continuous) loop is
+:class:`~.unified.UnifiedLoop` at :func:`~.unified.unified_step` (half the accuracy step).
 
 Definitions: settling time, convergence and the summary are those of
 :mod:`~.trajectory` (a :class:`SimulationResult` is a :class:`~.trajectory.Trajectory`);
@@ -41,25 +41,19 @@ import numpy as np
 from flexarm_plant.actuation import ActuationModel, FixedDelay, ZeroOrderHold
 from flexarm_plant.case import ArmCase
 from flexarm_plant.dynamics import ArmDynamics
+from flexarm_plant.integrator import accuracy_step
 from flexarm_plant.simulator import DivergenceRule, PlantSimulator
 
 from .config import ControllerParameters, LoopVariant
-from .controller import (
-    COARSE,
-    FINE,
-    Controller,
-    ControllerDesign,
-    UnifiedLoop,
-    accuracy_step,
-    unified_step,
-)
-from .loops import loop_for
+from .controller import Controller, ControllerDesign
+from .loops import COARSE, FINE, loop_for
 from .trajectory import (  # noqa: F401 - settling_time is re-exported for callers
     MIN_DWELL_S,
     SETTLING_BAND_DEG,
     Trajectory,
     settling_time,
 )
+from .unified import UnifiedLoop, unified_step
 
 #: The divergence rule's bounds offline (:class:`flexarm_plant.simulator.DivergenceRule`):
 #: tip deflection as a multiple of the beam length, joint error from the target (deg).
@@ -179,8 +173,8 @@ def simulate(
         Force the unified (continuous) loop (``True``) or a sampled run (``False``).
     damping, initial : optional overrides of the plant's ``beta`` and initial deflection.
     max_step : float, optional
-        Integration step bound (s); default :func:`~.controller.accuracy_step` of the plant
-        (and never more than ``dt``).
+        Integration step bound (s); default :func:`~flexarm_plant.integrator.accuracy_step` of
+        the plant (and never more than ``dt``).
     variant : optional :class:`~.config.LoopVariant` override.
     design : ControllerDesign, optional
         Reuse a design (for the same arm); saves the start-up. Its parameters are used unless

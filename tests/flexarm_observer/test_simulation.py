@@ -13,7 +13,7 @@ from scipy.integrate import solve_ivp
 
 from flexarm_bringup.cases import load_case
 from flexarm_observer.config import LoopVariant
-from flexarm_observer.controller import COARSE, FINE, ControllerDesign, UnifiedLoop
+from flexarm_observer.controller import COARSE, FINE, ControllerDesign
 from flexarm_observer.simulation import settling_time, simulate
 from flexarm_observer.stability import (
     continuous_loop_matrix,
@@ -25,6 +25,7 @@ from flexarm_observer.stability import (
     spectral_radius,
     stability_report,
 )
+from flexarm_observer.unified import UnifiedLoop
 
 SUMMARY_KEYS = {
     "case",
