@@ -281,9 +281,6 @@ class ThreadMap:
                     on_done(i, results[i])
         return results
 
-    def close(self) -> None:
-        pass
-
 
 # -- progress ----------------------------------------------------------------------------------
 class ProgressBar:
@@ -370,72 +367,16 @@ class SweepResult:
         }
 
     def table(self) -> tuple[list[list[Any]], list[str]]:
-        headers = ["dt (ms)", "role", "converged", "t_s (s)", "latency p50 (ms)",
-                   "period p50 (ms)", "linear ln(rho)/dt (1/s)"]
-        def ms(value):
-            return None if value is None else value * 1e3
+        """Rows and headers of the sweep's table (:func:`~.sweep_report.sweep_table`)."""
+        from .sweep_report import sweep_table
 
-        rows = []
-        for p in self.points:
-            rows.append([p["dt_s"] * 1e3, p.get("role"),
-                         f"{p['converged_fraction'] * p['repeats']:.0f}/{p['repeats']}",
-                         p.get("settling_time_s"), ms(p.get("latency_p50_s")),
-                         ms(p.get("period_p50_s")), p.get("linear_growth_1_s")])
-        return rows, headers
+        return sweep_table(self)
 
     def plot(self, path: str | os.PathLike) -> None:
-        """Converged fraction, settling time, latency and period per dt; linear growth right."""
-        import matplotlib
+        """The sweep's figure at ``path`` (:func:`~.sweep_report.plot_sweep`)."""
+        from .sweep_report import plot_sweep
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        pts = self.points
-        ms = np.array([p["dt_s"] * 1e3 for p in pts])
-        fig, axes = plt.subplots(3, 1, figsize=(7.5, 7.5), dpi=120, sharex=True)
-        ax = axes[0]
-        ax.plot(ms, [p["converged_fraction"] for p in pts], "ko-", ms=3, lw=0.8,
-                label="converged fraction")
-        ax.set_ylabel("converged fraction")
-        ax.set_ylim(-0.05, 1.05)
-        right = ax.twinx()
-        if self.linear_scan is not None:
-            dts, growth = self.linear_scan
-            right.plot(dts * 1e3, growth, "r-", lw=0.6, label=r"linear $\ln\rho/\Delta t$")
-            right.set_yscale("symlog", linthresh=0.01)
-        right.set_ylabel(r"linear $\ln\rho/\Delta t$ (1/s)", color="r")
-        for value, style in ((self.critical_sample_period_s, "--"),):
-            if value is not None:
-                for a in axes:
-                    a.axvline(value * 1e3, color="g", lw=0.7, ls=style)
-        ax.grid(True, lw=0.3)
-        ts = [(p["dt_s"] * 1e3, p["settling_time_s"]) for p in pts
-              if p.get("settling_time_s") is not None]
-        if ts:
-            axes[1].plot(*zip(*ts), "bs-", ms=3, lw=0.8)
-        axes[1].set_ylabel("settling time (s)")
-        axes[1].grid(True, lw=0.3)
-        for key, style, label in (("latency_p50_s", "m^-", "latency p50"),
-                                  ("latency_p99_s", "mv:", "latency p99"),
-                                  ("period_p50_s", "co-", "period p50")):
-            xy = [(p["dt_s"] * 1e3, p[key] * 1e3) for p in pts if p.get(key) is not None]
-            if xy:
-                axes[2].plot(*zip(*xy), style, ms=3, lw=0.8, label=label)
-        axes[2].set_ylabel("ms")
-        axes[2].set_xlabel(r"$\Delta t$ (ms)")
-        axes[2].grid(True, lw=0.3)
-        if axes[2].get_legend_handles_labels()[0]:
-            axes[2].legend(fontsize=8)
-        else:
-            axes[2].text(0.5, 0.5, "no loop timing (offline points)", ha="center",
-                         va="center", transform=axes[2].transAxes, color="0.5")
-        c = self.config
-        crit = self.critical_sample_period_s
-        fig.suptitle(f"{c.case} sweep ({c.mode}, actuation {c.actuation or 'default'}): "
-                     f"critical {'none' if crit is None else f'{crit * 1e3:.3f} ms'}")
-        fig.tight_layout()
-        fig.savefig(path)
-        plt.close(fig)
+        plot_sweep(self, path)
 
 
 def run_sweep(config: SweepConfig, executor=None, progress: ProgressBar | None = None,
