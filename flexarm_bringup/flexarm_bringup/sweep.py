@@ -286,10 +286,9 @@ class ThreadMap:
 class ProgressBar:
     """``[#####-----] 5/12 points  elapsed 0:12  ETA 0:17`` on a stream (stderr)."""
 
-    def __init__(self, stream=sys.stderr, width: int = 24, workers: int = 1):
+    def __init__(self, stream=sys.stderr, width: int = 24):
         self.stream = stream
         self.width = width
-        self.workers = max(1, workers)
         self.planned = 0
         self.done = 0
         self.started = time.monotonic()

@@ -87,7 +87,7 @@ def cmd_jitter_map(args) -> int:
         variant=args.variant, initial=args.initial, mean_square=args.mean_square)
     if min(config.dts) <= 0:
         raise ValueError("--dt-range: sample periods must be positive")
-    progress = ProgressBar(sys.stderr, workers=args.jobs)
+    progress = ProgressBar(sys.stderr)
     with make_executor(args.jobs, args.scheduler) as executor:
         try:
             record = run_jitter_map(config, executor, progress)

@@ -82,7 +82,7 @@ def cmd_sweep(args) -> int:
         from ..executors import make_executor
 
         executor = make_executor(args.jobs, args.scheduler)
-    progress = ProgressBar(sys.stderr, workers=args.jobs)
+    progress = ProgressBar(sys.stderr)
     try:
         result = run_sweep(config, executor, progress)
     finally:
