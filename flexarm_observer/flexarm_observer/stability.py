@@ -309,9 +309,11 @@ def find_critical_sample_period(
                           grid=grid, tolerance=tolerance, variant=variant, initial=initial,
                           damping=damping, criterion=criterion,
                           controller_params=controller_params)
-    lo, hi = found.bracket_s
+    lo, _ = found.bracket_s
+    # the record is deterministic: the runs' wall times stay out of it
+    points = [{k: v for k, v in point.items() if k != "wall_time_s"} for point in found.points]
     return NonlinearCritical(found.case, found.variant, found.critical_sample_period_s, lo,
-                             found.first_failed_s, found.points, found.runs)
+                             found.first_failed_s, points, found.runs)
 
 
 __all__ = [
