@@ -5,7 +5,7 @@ fields rosbag2's own writer puts in it, so ``ros2 bag info`` / ``ros2 bag play``
 ``mcap-ros2-support`` read it as one of theirs:
 
 - MCAP (:class:`McapBagWriter`, on the ``mcap`` library): header profile ``ros2`` and library
-  :data:`MCAP_LIBRARY` (what rosbag2's MCAP plugin writes through libmcap), one ``ros2msg``
+  :data:`MCAP_LIBRARY` (the library that wrote the file, as rosbag2 fills it in), one ``ros2msg``
   schema per type, ``cdr`` channels with the metadata ``offered_qos_profiles`` and
   ``topic_type_hash`` (RIHS01), uncompressed chunks, a ``rosbag2`` metadata record holding
   the serialised bag metadata (written at open and again at close, as rosbag2 does);

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from importlib.metadata import version as _version
 from pathlib import Path
 from typing import Any
 
@@ -24,10 +25,10 @@ from .metadata import (
     yaml_text,
 )
 
-#: The MCAP header's library field as rosbag2 writes it: its MCAP plugin writes through libmcap
-#: (mcap_vendor of Kilted: MCAP C++ 1.4.2), whose writer fills in ``"libmcap <version>"``. The
-#: bag names its real writer in ``custom_data["recorded_by"]``.
-MCAP_LIBRARY = "libmcap 1.4.2"
+#: The MCAP header's library field: the library that wrote the file, as rosbag2 fills it in
+#: (its plugin writes through libmcap, so its bags say ``"libmcap <version>"``; ours are written
+#: by the Python ``mcap`` package, in rosbag2's layout, and say so).
+MCAP_LIBRARY = f"mcap-python {_version('mcap')} (flexarm recorder, rosbag2 layout)"
 #: MCAP profile of ROS 2 bags.
 MCAP_PROFILE = "ros2"
 #: Chunk size (bytes): libmcap's default, which rosbag2 keeps (768 KiB).
