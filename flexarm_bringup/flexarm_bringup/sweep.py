@@ -38,6 +38,7 @@ from flexarm_observer.boundary import (
     search_boundary,
 )
 from flexarm_observer.config import LoopVariant
+from flexarm_observer.loops import loop_for
 
 MODES = ("offline", "lockstep", "realtime")
 #: The run's own timing fields of ``flexarm run --json`` that a DDS point keeps.
@@ -402,7 +403,7 @@ def run_sweep(config: SweepConfig, executor=None, progress: ProgressBar | None =
     sigma = None
     linear_critical = None
     lo_dt, hi_dt = min(c.dts), max(c.dts)
-    if params.variant != LoopVariant.DELAY_COMPENSATED and hi_dt > lo_dt:
+    if loop_for(params.variant).has_linear_loop and hi_dt > lo_dt:
         found, dts, growth = linear_windows(design, lo_dt, hi_dt, c.linear_step, params.variant)
         windows = found if c.windows else []
         scan = (dts, growth)

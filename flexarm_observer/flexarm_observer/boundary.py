@@ -33,6 +33,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from .config import LoopVariant
+from .loops import loop_for
 from .stability import GROWTH_THRESHOLD, growth_rate, plant_linear_model, spectral_radius
 
 #: Default coarse grid of the nonlinear search (s).
@@ -419,7 +420,7 @@ def find_boundary(
     windows: list[LinearWindow] = []
     sigma = None
     linear_critical = None
-    if loop_variant != LoopVariant.DELAY_COMPENSATED and grid[-1] > grid[0]:
+    if loop_for(loop_variant).has_linear_loop and grid[-1] > grid[0]:
         windows, _, _ = linear_windows(design, grid[0], grid[-1], linear_step, loop_variant,
                                        damping)
         sigma = _growth_function(design, loop_variant, damping)

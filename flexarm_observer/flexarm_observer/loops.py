@@ -300,6 +300,11 @@ class LoopSpec:
     online: bool = True
 
     @property
+    def has_linear_loop(self) -> bool:
+        """:meth:`loop_matrix` exists (the predictive loop's state depends on the delay)."""
+        return not self.predictive
+
+    @property
     def plant_applies_coarse_law(self) -> bool:
         """The plant evaluates the PD law (68)-(69) itself during coarse control (offline)."""
         return self.coarse_method == "unheld"

@@ -234,7 +234,7 @@ def spin(node: Node, priority: int = 0) -> None:
     garbage collection and dropped before the teardown, so that neither (10^5 objects, up to
     hundreds of ms of CPU) runs at real-time priority and stalls another real-time loop.
 
-    ``EventsExecutor.spin()`` did not return on SIGINT here (rclpy 9.1.2), so the loop spins
+    ``EventsExecutor.spin()`` does not return on SIGINT with the pinned rclpy, so the loop spins
     for 0.2 s at a time (``spin_until_future_complete`` on a future that never completes:
     every event in that time, less per-event Python than ``spin_once``), checking ``rclpy.ok()``.
     """
