@@ -300,18 +300,19 @@ def test_realtime_refuses_commands_due_in_the_future_or_long_ago():
 
 def test_realtime_watchdog_brakes_faults_and_rearms_into_a_new_session():
     decel = 20.0
-    rig = Rig(timing_mode="realtime", actuation_delay=0.004, brake_deceleration=decel)
+    # a 24 ms delay puts the default timeout (delay + 3 dt) above its 50 ms floor
+    rig = Rig(timing_mode="realtime", actuation_delay=0.024, brake_deceleration=decel)
     core, port = rig.core, rig.port
     rig.start(sample_period=0.01)
-    assert core.watchdog.timeout == pytest.approx(0.004 + 3 * 0.01)
+    assert core.watchdog.timeout == pytest.approx(0.024 + 3 * 0.01)
     _run(rig, 301, answer_every=10)  # the joints up to speed; the last answer at 301 ms
     assert core.status == Status.RUNNING and abs(core.sim.z[2]) > 0.1
-    _run(rig, 34)  # silent for the timeout: still running
+    _run(rig, 54)  # silent for the timeout: still running
     assert core.status == Status.RUNNING
     _run(rig, 2)
     assert core.status == Status.FAULT
-    assert core.reason.startswith("watchdog: no valid command for 0.03")
-    assert "timeout 0.034 s" in core.reason and core.fault is not None
+    assert core.reason.startswith("watchdog: no valid command for 0.05")
+    assert "timeout 0.054 s" in core.reason and core.fault is not None
     fault_state = next(s for s in port.states if s.status == Status.FAULT)
     assert fault_state.session == 101
     assert any(level == "error" and "FAULT" in text for level, text in port.logs)
@@ -383,11 +384,11 @@ def test_lockstep_refuses_an_implausible_sample_period_and_realtime_keeps_its_wa
     rig.send(rig.answer((1.0, 1.0), dt=1e300))  # would integrate for ages: held instead
     assert rig.core.sim.t == pytest.approx(0.02)
     assert rig.core.drop_reasons == {"sample period": 1}
-    rig = Rig(timing_mode="realtime", actuation_delay=0.004)
+    rig = Rig(timing_mode="realtime", actuation_delay=0.024)
     rig.start()
     _run(rig, 2)
     rig.send(rig.answer((0.0, 0.0), dt=1e300))
-    assert rig.core.watchdog.timeout == pytest.approx(0.034)  # not stretched to 3e300 s
+    assert rig.core.watchdog.timeout == pytest.approx(0.054)  # not stretched to 3e300 s
 
 
 # -- fuzz: any command stream
