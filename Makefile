@@ -107,7 +107,7 @@ test: setup
 run: setup
 	mkdir -p $(ROOT)/out
 	$(IN_ENV) flexarm run --case fig8 --dt 0.004 --mode realtime --duration 10 --priority 20 \
-	  --record out/fig8-realtime-$$(date +%Y%m%d-%H%M%S) --plot out/fig8-realtime.png
+	  --record out/fig8-realtime-$$(date +%Y%m%d-%H%M%S) --plot out/fig8-realtime.png --force
 
 clean:
 	rm -rf $(ROOT)/build $(ROOT)/install $(ROOT)/log $(ROOT)/.pytest_cache $(ROOT)/.ruff_cache
