@@ -128,6 +128,7 @@ def print_report(report: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
     from rclpy.utilities import remove_ros_args
 
     from .recording import BagRecorder
@@ -153,8 +154,12 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
 
-    # rclpy's handlers (SIGINT and SIGTERM) shut the context down, which ends spin() below.
-    rclpy.init(args=full_argv)
+    # SIGINT and SIGTERM only ask to stop: the context stays valid, so what the readers hold
+    # (received and acknowledged, not yet taken) is still written before the bag closes.
+    from flexarm_plant.ros_support import StopRequest
+
+    stop = StopRequest().install()
+    rclpy.init(args=full_argv, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     executor = None
     status = 0
@@ -194,14 +199,15 @@ def main(argv: list[str] | None = None) -> int:
 
             def _stop_when_due() -> None:
                 if time.monotonic() >= deadline:
-                    rclpy.try_shutdown()
+                    stop.requested = True
 
             node.create_timer(0.05, _stop_when_due)
         try:
             # spin_once in a loop, not spin(): the EventsExecutor's spin() of rclpy 9.1.2 does
             # not return when the context is shut down (it busy-loops); spin_once does.
-            while rclpy.ok():
+            while rclpy.ok() and not stop.requested:
                 executor.spin_once(timeout_sec=0.1)
+            drain(executor, node)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
     finally:
@@ -223,6 +229,26 @@ def main(argv: list[str] | None = None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     return status
+
+
+#: After the stop request, the recorder takes what its readers still hold until nothing new
+#: has come for ``DRAIN_QUIET_S``, at most ``DRAIN_MAX_S`` (inside the runner's 5 s grace).
+DRAIN_QUIET_S, DRAIN_MAX_S = 0.3, 3.0
+
+
+def drain(executor, node) -> None:
+    """Spin until the recorder's count has not grown for ``DRAIN_QUIET_S`` (or ``DRAIN_MAX_S``)."""
+    end = time.monotonic() + DRAIN_MAX_S
+    count, quiet_since = -1, time.monotonic()
+    import rclpy
+
+    while rclpy.ok() and time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.05)
+        now_count = sum(r.count for r in node.records.values())
+        if now_count != count:
+            count, quiet_since = now_count, time.monotonic()
+        elif time.monotonic() - quiet_since >= DRAIN_QUIET_S:
+            return
 
 
 if __name__ == "__main__":

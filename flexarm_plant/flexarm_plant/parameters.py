@@ -127,6 +127,9 @@ PLANT_NODE_SCHEMA = Schema([
     _spec("min_state_subscribers", 0,
           "hold at t = 0 until plant_state has this many subscribers (the runner, a recorder)",
           "", (0, 64)),
+    _spec("min_tip_subscribers", 1,
+          "hold at t = 0 until tip_measurement has this many subscribers (the observer, and "
+          "every recorder that must have the run from its first sample)", "", (1, 64)),
     _spec("start_on_request", False,
           "also hold at t = 0 until ~/start (std_srvs/Trigger) is called: for a runner that "
           "knows when everything it started is matched"),
@@ -167,6 +170,7 @@ class PlantConfig:
     actuation_delay: float = 0.004
     max_catch_up_steps: int = 0
     min_state_subscribers: int = 0
+    min_tip_subscribers: int = 1
     start_on_request: bool = False
     command_timeout: float = 0.5
     realtime_priority: int = 0

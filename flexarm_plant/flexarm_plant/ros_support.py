@@ -12,7 +12,9 @@ import copy
 import gc
 import json
 import os
+import signal
 import sys
+import time
 from collections.abc import MutableMapping
 from typing import Any
 
@@ -24,6 +26,7 @@ from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from .parameters import ARM_SCHEMA, PLANT_ARM_SCHEMA
 from .parameters import TIMING_MODES as TIMING_MODES
@@ -227,8 +230,8 @@ def print_report(report: dict) -> None:
     print(REPORT_PREFIX + json.dumps(report, default=float), flush=True)
 
 
-def spin(node: Node, priority: int = 0) -> None:
-    """Spin ``node`` on the EventsExecutor until SIGINT/SIGTERM (or rclpy shutdown).
+def spin(node: Node, priority: int = 0, stop: StopRequest | None = None) -> None:
+    """Spin ``node`` on the EventsExecutor until ``stop`` is requested (or rclpy shutdown).
 
     ``priority`` > 0: SCHED_FIFO for the spinning only. It is raised after the start-up's
     garbage collection and dropped before the teardown, so that neither (10^5 objects, up to
@@ -251,7 +254,7 @@ def spin(node: Node, priority: int = 0) -> None:
     if priority > 0:
         set_realtime_priority(node, priority)  # the executor's threads exist now: all get it
     try:
-        while rclpy.ok(context=node.context):
+        while rclpy.ok(context=node.context) and not (stop is not None and stop.requested):
             executor.spin_until_future_complete(never, timeout_sec=0.2)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -266,19 +269,75 @@ def spin(node: Node, priority: int = 0) -> None:
         executor.shutdown()  # before destroying the node, or Fast DDS leaves /dev/shm files
 
 
+class StopRequest:
+    """SIGINT/SIGTERM as a request to stop spinning, with the context still valid.
+
+    rclpy's own handlers shut the context down at the signal, so a node could no longer wait
+    for its reliable subscribers (a recorder that lags after a stall) to acknowledge what it
+    published: those samples were lost with the writer. These handlers only set a flag.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, Any] = {}
+
+    def install(self) -> StopRequest:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            self._previous[signum] = signal.signal(signum, self._on_signal)
+        return self
+
+    def _on_signal(self, signum, frame) -> None:
+        if self.requested:  # a second signal: stop waiting, as rclpy's handler would
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def restore(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+
+
+#: How long a stopping node waits, over all its reliable publishers, for its subscribers to
+#: acknowledge every sample (well inside the runner's 5 s between SIGINT and SIGTERM).
+ACK_WAIT_S = 2.0
+
+
+def wait_for_acknowledgements(node: Node, budget: float = ACK_WAIT_S) -> list[str]:
+    """Wait up to ``budget`` seconds in all until every reliable publisher of ``node`` has its
+    samples acknowledged; the topics that were still waiting."""
+    deadline = time.monotonic() + budget
+    waiting = []
+    for publisher in list(node.publishers):
+        left = max(0.0, deadline - time.monotonic())
+        try:
+            done = publisher.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+        except Exception:  # noqa: BLE001 - a publisher already destroyed: nothing to wait for
+            continue
+        if not done:
+            waiting.append(publisher.topic_name)
+    return waiting
+
+
 def run_node(factory, name: str, args: list[str] | None = None) -> int:
     """``main`` of a node executable: init, build ``factory()``, spin, report, tear down.
 
-    The node's ``realtime_priority`` (if any) applies while it spins (:func:`spin`). Start-up
-    errors are printed as ``NAME: error: ...`` (exit status 1); the report line is printed on
-    every exit of a node that was built.
+    The node's ``realtime_priority`` (if any) applies while it spins (:func:`spin`). SIGINT and
+    SIGTERM stop the spinning (:class:`StopRequest`); before the node is destroyed, its reliable
+    publishers wait for their subscribers' acknowledgements (:func:`wait_for_acknowledgements`),
+    so a recorder still gets every sample. Start-up errors are printed as ``NAME: error: ...``
+    (exit status 1); the report line is printed on every exit of a node that was built.
     """
     default_discovery_range()
-    rclpy.init(args=args)
+    stop = StopRequest().install()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
         node = factory()
-        spin(node, int(getattr(node, "realtime_priority", 0)))
+        spin(node, int(getattr(node, "realtime_priority", 0)), stop)
+        if rclpy.ok(context=node.context):
+            waiting = wait_for_acknowledgements(node)
+            if waiting:
+                node.get_logger().warning(
+                    f"stopping with unacknowledged samples on {', '.join(waiting)}")
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception as error:  # noqa: BLE001 - report start-up errors plainly
@@ -289,4 +348,5 @@ def run_node(factory, name: str, args: list[str] | None = None) -> int:
             print_report(node.report())
             node.destroy_node()
         rclpy.try_shutdown()
+        stop.restore()
     return 0

@@ -213,6 +213,9 @@ class PlantSupervisor:
         links = self.links()
         if links.tip_subscribers < 1:
             return "no subscriber of tip_measurement (the observer) yet"
+        if links.tip_subscribers < self.config.min_tip_subscribers:
+            return (f"tip_measurement has {links.tip_subscribers} of "
+                    f"{self.config.min_tip_subscribers} subscribers")
         if links.command_publishers < 1:
             return "no publisher of joint_command (the observer) yet"
         needed = self.config.min_state_subscribers

@@ -452,7 +452,9 @@ def test_signal_on_flexarm_run_leaves_a_complete_bag(tmp_path, ros_env, signum):
         assert counts[topic] == report["topics"][topic]["recorded"], topic
         assert counts[topic] > 0, topic
     for topic in ("/plant_state", "/observer_state"):  # reliable: nothing missing in between
-        got = sorted(sequences[topic])
+        # (an observer that held through a stall publishes its HOLD state with the sequence of
+        # its next sample: a repeated number, not a lost one)
+        got = sorted(set(sequences[topic]))
         assert got == list(range(got[0], got[0] + len(got))), topic
 
 
@@ -543,16 +545,18 @@ def test_analyze_reindexes_a_killed_recorders_bag(tmp_path, ros_env, spawn):
     """A second recorder on a lockstep run, killed with SIGKILL after the run: no metadata.yaml.
     ``flexarm analyze`` rebuilds it, and the result equals the analysis of the run's own bag."""
     killed = tmp_path / "killed"
-    # subscribed at once (known types, reliable as the lockstep publishers), tip first; the
-    # plant waits for this recorder's plant_state reader too (min_state_subscribers 3: the
-    # runner's Monitor, the run's recorder, this one), announced after its tip reader
+    # subscribed at once (known types, reliable as the lockstep publishers); the plant waits
+    # until this recorder's readers are matched too: plant_state (min_state_subscribers 3: the
+    # runner's Monitor, the run's recorder, this one) and tip_measurement (3: the observer,
+    # the run's recorder, this one)
     recorder, ready, _report = start_recorder(
         spawn, killed, "--topics", *TOPICS, "--qos", *(f"{t}=reliable" for t in TOPICS))
     wait_for(lambda: (read_json(ready) or {}).get("subscribed") == list(TOPICS), 30,
              "the recorder's subscriptions", recorder)
     own = tmp_path / "own"
     lockstep_run(ros_env, tmp_path, own, extra=("--domain-id", ros_env["ROS_DOMAIN_ID"],
-                                                "--param", "plant.min_state_subscribers=3"))
+                                                "--param", "plant.min_state_subscribers=3",
+                                                "--param", "plant.min_tip_subscribers=3"))
     time.sleep(2.5)  # past the recorder's next chunk flush (every second)
     recorder.proc.send_signal(signal.SIGKILL)
     recorder.wait(timeout=10)

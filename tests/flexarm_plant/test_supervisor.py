@@ -141,6 +141,20 @@ def test_start_on_request_and_min_state_subscribers():
     assert core.request_start() == (False, "already started")
 
 
+def test_min_tip_subscribers_holds_the_start_for_every_recorder():
+    rig = Rig(timing_mode="lockstep", min_tip_subscribers=3)
+    core = rig.core
+    core.ready(Ready(core.session, True, sample_period=0.01))
+    rig.links = Links(2, 1, 1)
+    core.poll_start()
+    assert core.status == Status.WAITING
+    assert core.reason == "tip_measurement has 2 of 3 subscribers"
+    assert not rig.port.measurements
+    rig.links = Links(3, 1, 1)
+    core.poll_start()
+    assert core.status == Status.RUNNING and len(rig.port.measurements) == 1
+
+
 def test_a_withdrawn_observer_faults_a_running_realtime_plant():
     rig = Rig(timing_mode="realtime")
     rig.start()
