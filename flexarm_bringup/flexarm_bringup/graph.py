@@ -64,6 +64,9 @@ class RunResult:
     #: the error behind the fault (with the log tail of a process that died)
     fault_detail: str | None = None
     warnings: list[str] = field(default_factory=list)
+    #: what stood between plant and observer (:meth:`GraphConfig.link_description`) and the loss
+    #: measured on it (:func:`measured_link`); None for the plain graph
+    link: dict[str, Any] | None = None
 
 
 def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: str | None = None,
@@ -72,6 +75,90 @@ def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: st
               on_domain: Callable[[int, bool], None] | None = None,
               keep_monitor: bool = False, keep_logs: bool = True) -> RunResult:
     """Start the graph, run ``config.duration`` of plant time, stop it, summarise what was received.
+
+    With ``config.netns`` the plant runs in one network namespace and everything else (the
+    observer, the relay, the recorder and this process's Monitor) in the other, joined by a veth
+    (:class:`~.netns.LinkNamespaces`, ``link.loss`` dropped by its nftables rule); the
+    namespaces are removed before this returns, also after a failure or an interrupt
+    (Ctrl-C, SIGTERM; not SIGKILL: :func:`~.netns.remove_stale` clears those at the next run).
+    """
+    kwargs = dict(domain_id=domain_id, work_dir=work_dir, wall_timeout=wall_timeout,
+                  startup_timeout=startup_timeout, progress=progress, on_domain=on_domain,
+                  keep_monitor=keep_monitor, keep_logs=keep_logs)
+    if not config.netns:
+        result = _run_graph(config, **kwargs)
+        result.link = measured_link(config, result.reports, None)
+        return result
+    from .netns import LinkNamespaces, NetnsError, remove_stale
+
+    handlers = _terminate_as_interrupt()  # SIGTERM during the set-up still tears it down
+    try:
+        remove_stale()
+        loss = config.link.loss if config.link is not None else 0.0
+        try:
+            with LinkNamespaces(loss_percent=round(loss * 100.0, 6)) as namespaces:
+                with namespaces.entered("b"):
+                    result = _run_graph(config, namespaces=namespaces, **kwargs)
+                counters = veth = None
+                try:
+                    if namespaces.loss_percent:
+                        counters = {"plant_side": namespaces.counters("a"),
+                                    "observer_side": namespaces.counters("b")}
+                    veth = {"plant_side": namespaces.veth_counters("a"),
+                            "observer_side": namespaces.veth_counters("b")}
+                except (NetnsError, ValueError, KeyError) as error:
+                    result.warnings.append(f"no veth or nftables counters: {error}")
+                names = {"plant": f"{namespaces.names['a']} ({namespaces.addresses['a']})",
+                         "observer": f"{namespaces.names['b']} ({namespaces.addresses['b']})"}
+        except NetnsError as error:
+            raise GraphError(f"--netns: {error}") from None
+    finally:
+        _restore_signals(handlers)
+    result.link = measured_link(config, result.reports, counters)
+    if result.link is not None:
+        result.link["namespaces"] = names
+        result.link["veth"] = veth
+    return result
+
+
+def measured_link(config: GraphConfig, reports: Mapping[str, Any],
+                  nft: Mapping[str, Mapping[str, int]] | None) -> dict[str, Any] | None:
+    """:meth:`GraphConfig.link_description` and the loss measured where it was made.
+
+    ``measured_loss``: messages the relay dropped over messages it received (both control
+    topics; a lockstep re-send counts again), or, for loss by nftables, UDP packets dropped
+    over UDP packets out of the veth on both sides (``nft``: the rule's counters; discovery,
+    ``plant_state`` and re-sent packets included).
+    """
+    info = config.link_description()
+    if info is None:
+        return None
+    info["measured_loss"] = None
+    relay = reports.get("link") if isinstance(reports.get("link"), dict) else None
+    if relay is not None:
+        streams = relay.get("streams") or {}
+        info["relay_streams"] = streams
+        received = sum(int(v.get("received", 0)) for v in streams.values())
+        dropped = sum(int(v.get("dropped", 0)) for v in streams.values())
+        if info["loss_by"] == "relay" and received:
+            info["measured_loss"] = dropped / received
+    if nft is not None:
+        info["nftables"] = {k: dict(v) for k, v in nft.items()}
+        packets = sum(v["udp_packets"] for v in nft.values())
+        dropped = sum(v["dropped"] for v in nft.values())
+        if info["loss_by"] == "nftables" and packets:
+            info["measured_loss"] = dropped / packets
+    return info
+
+
+def _run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: str | None = None,
+               wall_timeout: float | None = None, startup_timeout: float = 60.0,
+               progress: Callable[[dict], None] | None = None,
+               on_domain: Callable[[int, bool], None] | None = None,
+               keep_monitor: bool = False, keep_logs: bool = True,
+               namespaces: Any = None) -> RunResult:
+    """:func:`run_graph` in this process's network namespace; the processes where
+    ``namespaces`` (a :class:`~.netns.LinkNamespaces`) puts them, if given.
 
     The plant's ``stop_time`` is the duration (plant time: simulated in lockstep, wall in
     realtime), so the plant itself ends the loop exactly there; the runner waits for that (or for
@@ -113,6 +200,7 @@ def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: st
     executor.add_node(monitor.node)
     never = Future()  # spin_until_future_complete(never, t): every event for t seconds
     graph = Graph(config, env, work)
+    graph.namespaces = namespaces
     t_begin = time.monotonic()
     interrupted = False
     handlers = _terminate_as_interrupt()

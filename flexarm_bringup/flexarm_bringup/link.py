@@ -103,14 +103,22 @@ class LinkModel:
     def __init__(self, config: LinkConfig):
         self.config = config
 
-    def _rng(self, stream: str, sequence: int) -> random.Random:
+    def _rng(self, stream: str, sequence: int, attempt: int = 0) -> random.Random:
         # A string seed is hashed with SHA-512: the same in every process and Python version.
-        return random.Random(f"{self.config.seed}/{stream}/{int(sequence)}")
+        key = f"{self.config.seed}/{stream}/{int(sequence)}"
+        return random.Random(key if attempt == 0 else f"{key}/{int(attempt)}")
 
-    def draw(self, stream: str, sequence: int) -> float | None:
-        """Delay (s) of message ``sequence`` on ``stream``, or None when it is lost."""
+    def draw(self, stream: str, sequence: int, attempt: int = 0) -> float | None:
+        """Delay (s) of message ``sequence`` on ``stream``, or None when it is lost.
+
+        ``attempt``: how many times the same message (stream and sequence) came to the link
+        before; a re-sent message (lockstep re-sends what was not answered) gets a draw of its
+        own, else a message dropped once would be dropped on every re-send and the lockstep
+        loop would wait forever. The first attempt's draw is the one of (seed, stream,
+        sequence) alone.
+        """
         cfg = self.config
-        rng = self._rng(stream, sequence)
+        rng = self._rng(stream, sequence, attempt)
         lost = rng.random() < cfg.loss
         sigma = cfg.jitter
         if cfg.distribution == "normal":
@@ -136,6 +144,8 @@ class StreamCounters:
     unreadable: int = 0
     #: largest lateness of a release against its scheduled time, s
     max_release_lateness: float = 0.0
+    #: messages that came again (same sequence: lockstep re-sends), each with a draw of its own
+    repeated: int = 0
 
 
 class DelayLine:
@@ -156,6 +166,7 @@ class DelayLine:
         self._heap: list[tuple[float, int, str, Any]] = []
         self._order = itertools.count()
         self._last_release: dict[str, float] = {}
+        self._attempts: dict[tuple[str, int], int] = {}
         self._cond = threading.Condition()
         self._closed = False
         self.counters: dict[str, StreamCounters] = {}
@@ -181,7 +192,11 @@ class DelayLine:
                 counter.unreadable += 1
                 delay: float | None = self.model.config.delay
             else:
-                delay = self.model.draw(stream, sequence)
+                attempt = self._attempts.get((stream, sequence), 0)
+                self._attempts[(stream, sequence)] = attempt + 1
+                if attempt:
+                    counter.repeated += 1
+                delay = self.model.draw(stream, sequence, attempt)
             if delay is None:
                 counter.dropped += 1
                 return None

@@ -22,23 +22,34 @@ namespaces), so callers and tests can skip with the reason.
 
 from __future__ import annotations
 
+import ctypes
 import ipaddress
 import itertools
 import json
+import math
 import os
+import re
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
-from .fastdds import interface_profile_xml, profile_environment, write_profile
+from .fastdds import (
+    LEGACY_PROFILE_VARIABLE,
+    interface_profile_xml,
+    profile_environment,
+    write_profile,
+)
 
 TABLE = "flexarm_link"
 PREFIX = "flexarm-link"
 DEFAULT_ADDRESSES = ("10.231.0.1", "10.231.0.2")
 LOSS_MODES = ("random", "periodic")
+CLONE_NEWNET = 0x40000000  # setns(2) namespace type
 _counter = itertools.count()
 
 
@@ -97,10 +108,25 @@ def leftovers() -> list[str]:
     return found
 
 
-def loss_ruleset(device: str, loss_percent: int, mode: str = "random") -> str:
-    """The nftables table that drops ``loss_percent`` % of the UDP packets out of ``device``."""
-    if not 0 <= int(loss_percent) <= 100:
+def _loss_rule(loss_percent: float) -> tuple[int, int]:
+    """``(modulus, below)`` of ``numgen ... mod modulus < below`` for ``loss_percent`` %.
+
+    Whole percents keep ``mod 100``; other values use ``mod 10000`` (a resolution of 0.01 %).
+    """
+    percent = float(loss_percent)
+    if not (math.isfinite(percent) and 0 <= percent <= 100):
         raise ValueError(f"loss_percent must be in 0..100, got {loss_percent}")
+    if percent == int(percent):
+        return 100, int(percent)
+    hundredths = round(percent * 100)
+    if abs(hundredths - percent * 100) > 1e-6:
+        raise ValueError(f"nftables loss has a resolution of 0.01 %, got {loss_percent} %")
+    return 10000, hundredths
+
+
+def loss_ruleset(device: str, loss_percent: float, mode: str = "random") -> str:
+    """The nftables table that drops ``loss_percent`` % of the UDP packets out of ``device``."""
+    modulus, below = _loss_rule(loss_percent)
     if mode not in LOSS_MODES:
         raise ValueError(f"loss mode must be one of {', '.join(LOSS_MODES)}, got {mode!r}")
     generator = "random" if mode == "random" else "inc"
@@ -108,10 +134,32 @@ def loss_ruleset(device: str, loss_percent: int, mode: str = "random") -> str:
             f"  chain egress {{\n"
             f"    type filter hook output priority filter; policy accept;\n"
             f"    oifname \"{device}\" meta l4proto udp counter\n"
-            f"    oifname \"{device}\" meta l4proto udp numgen {generator} mod 100 < "
-            f"{int(loss_percent)} counter drop\n"
+            f"    oifname \"{device}\" meta l4proto udp numgen {generator} mod {modulus} < "
+            f"{below} counter drop\n"
             f"  }}\n"
             f"}}\n")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale() -> list[str]:
+    """Delete the namespaces of this module whose creating process is gone (a run killed with
+    SIGKILL cannot clean up); those of live processes are left alone. Returns the names."""
+    removed = []
+    for name in namespaces():
+        match = re.fullmatch(rf"{PREFIX}-(?:probe-)?(\d+)(?:-\d+-[ab])?", name)
+        if match and not _pid_alive(int(match.group(1))):
+            _run(["ip", "netns", "delete", name], check=False)
+            removed.append(name)
+    return removed
 
 
 class LinkNamespaces:
@@ -119,20 +167,21 @@ class LinkNamespaces:
 
     Parameters
     ----------
-    loss_percent : UDP packets dropped on the way out of each namespace, % (integer 0-100).
+    loss_percent : UDP packets dropped on the way out of each namespace, % (0-100; whole
+        percents or hundredths of a percent).
     loss_mode : ``"random"`` (each packet independently) or ``"periodic"`` (exactly N in 100).
     addresses : the two veth addresses (side a, side b), inside a /24 of private space.
     work_dir : where the Fast DDS profiles are written (default: a temporary folder, removed).
     """
 
-    def __init__(self, loss_percent: int = 0, *, loss_mode: str = "random",
+    def __init__(self, loss_percent: float = 0, *, loss_mode: str = "random",
                  addresses: tuple[str, str] = DEFAULT_ADDRESSES,
                  work_dir: str | os.PathLike[str] | None = None):
         loss_ruleset("x", loss_percent, loss_mode)  # validate now
         pair = [ipaddress.IPv4Interface(f"{a}/24") for a in addresses]
         if pair[0].network != pair[1].network or pair[0].ip == pair[1].ip:
             raise ValueError(f"the two veth addresses must differ within one /24, got {addresses}")
-        self.loss_percent = int(loss_percent)
+        self.loss_percent = float(loss_percent)
         self.loss_mode = loss_mode
         self.addresses = {"a": addresses[0], "b": addresses[1]}
         number = next(_counter)
@@ -200,7 +249,19 @@ class LinkNamespaces:
             time.sleep(0.02)
 
     def teardown(self) -> None:
-        """Delete the tables and namespaces made (the veth goes with them); never raises."""
+        """Delete the tables and namespaces made (the veth goes with them); never raises.
+
+        SIGINT and SIGTERM are held back meanwhile (delivered afterwards), so a second Ctrl-C
+        cannot leave a namespace behind.
+        """
+        held = {signal.SIGINT, signal.SIGTERM}
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+        try:
+            self._teardown()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+    def _teardown(self) -> None:
         for ns in self._tables:
             _run(["ip", "netns", "exec", ns, "nft", "delete", "table", "inet", TABLE],
                  check=False)
@@ -221,9 +282,56 @@ class LinkNamespaces:
         """``argv`` run inside the namespace of ``side`` (``a`` or ``b``)."""
         return ["ip", "netns", "exec", self.names[side], *argv]
 
+    @contextmanager
+    def entered(self, side: str) -> Iterator[None]:
+        """This thread (and the threads and sockets it makes meanwhile) in the namespace of
+        ``side``, with its Fast DDS profile in ``os.environ``; both are undone at the end.
+
+        For a participant of the calling process (``flexarm run``'s monitor) beside the nodes
+        of ``side``. setns(2) moves the calling thread only: call it from the thread that then
+        creates the participant, before any participant of the process exists (Fast DDS reads
+        its profile file once).
+        """
+        libc = ctypes.CDLL(None, use_errno=True)
+        own = os.open("/proc/thread-self/ns/net", os.O_RDONLY)
+        wanted = self.environment(side, {})
+        dropped = ("ROS_STATIC_PEERS", LEGACY_PROFILE_VARIABLE)
+        saved = {k: os.environ.get(k) for k in (*wanted, *dropped)}
+        try:
+            target = os.open(f"/run/netns/{self.names[side]}", os.O_RDONLY)
+            try:
+                if libc.setns(target, CLONE_NEWNET) != 0:
+                    raise NetnsError(f"setns {self.names[side]}: "
+                                     f"{os.strerror(ctypes.get_errno())}")
+            finally:
+                os.close(target)
+            for key in dropped:
+                os.environ.pop(key, None)
+            os.environ.update(wanted)
+            try:
+                yield
+            finally:
+                for key, value in saved.items():
+                    if value is None:
+                        os.environ.pop(key, None)
+                    else:
+                        os.environ[key] = value
+                if libc.setns(own, CLONE_NEWNET) != 0:
+                    raise NetnsError(f"setns back: {os.strerror(ctypes.get_errno())}")
+        finally:
+            os.close(own)
+
     def environment(self, side: str, base: Mapping[str, str] | None = None) -> dict[str, str]:
         """``base`` (``os.environ``) with the Fast DDS profile of ``side`` (DDS over the veth)."""
         return profile_environment(self.profile_path(side), base)
+
+    def veth_counters(self, side: str) -> dict[str, int]:
+        """Packets and bytes sent and received on the veth end of ``side`` (the kernel's)."""
+        done = _run(["ip", "-n", self.names[side], "-json", "-s", "link", "show", "dev",
+                     self.devices[side]])
+        stats = json.loads(done.stdout)[0]["stats64"]
+        return {f"{way}_{unit}": int(stats[way][unit])
+                for way in ("tx", "rx") for unit in ("packets", "bytes")}
 
     def counters(self, side: str) -> dict[str, int]:
         """Packets seen and dropped by the loss rule of ``side`` (zeros without a rule)."""

@@ -145,6 +145,41 @@ def _positive(option: str, value: float | None, upper: float | None = None) -> N
         raise RunOptionError(f"{option} must be at most {upper:g} s, got {value}")
 
 
+def link_options(delay: str | None, jitter: str | None, loss: str | None):
+    """``--link-delay``, ``--link-jitter``, ``--link-loss`` -> a ``LinkConfig``, or None.
+
+    None when none of the three is given (no relay); a missing one is 0. The one parser of
+    ``flexarm run`` and ``flexarm sweep`` (``2ms``, ``500us``, ``0.002``; ``1%``, ``0.01``);
+    raises :class:`RunOptionError` naming the option.
+    """
+    if delay is None and jitter is None and loss is None:
+        return None
+    from .link import LinkConfig, LinkError, parse_fraction, parse_seconds
+
+    values = {}
+    for name, text, parse in (("delay", delay, parse_seconds), ("jitter", jitter, parse_seconds),
+                              ("loss", loss, parse_fraction)):
+        try:
+            values[name] = parse(text or "0")
+        except LinkError as error:
+            raise RunOptionError(f"--link-{name}: {error}") from None
+    try:
+        return LinkConfig(**values)
+    except LinkError as error:
+        raise RunOptionError(str(error)) from None
+
+
+def check_netns(netns: bool) -> None:
+    """``--netns`` needs root, ``ip`` and ``nft`` (:func:`~.netns.unavailable`); one line."""
+    if not netns:
+        return
+    from . import netns as namespaces
+
+    reason = namespaces.unavailable()
+    if reason is not None:
+        raise RunOptionError(f"--netns: {reason}")
+
+
 def check_options(args) -> None:
     """The plain options of ``flexarm run`` (``args`` from its parser)."""
     from .cases import case_path
@@ -163,3 +198,9 @@ def check_options(args) -> None:
         raise RunOptionError(f"--record {args.record}: exists already; give a new directory")
     if args.plot and Path(args.plot).exists() and not args.force:
         raise RunOptionError(f"--plot {args.plot}: exists already; give --force to replace it")
+    link_options(args.link_delay, args.link_jitter, args.link_loss)
+    if getattr(args, "netns", False):
+        if getattr(args, "foxglove", None) is not None:
+            raise RunOptionError("--foxglove serves this machine's namespace; the --netns graph "
+                                 "is in namespaces of its own: give one or the other")
+        check_netns(True)

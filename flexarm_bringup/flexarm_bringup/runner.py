@@ -211,6 +211,38 @@ class GraphConfig:
     #: runs the delay_compensated loop for it (None: the nodes' own parameters)
     actuation_delay: float | None = REALTIME_ACTUATION_DELAY
     link: Any = None  # a flexarm_bringup.link.LinkConfig: a relay between plant and observer
+    #: plant in one network namespace, observer (and relay, recorder, the runner's monitor) in
+    #: another, joined by a veth (:class:`~.netns.LinkNamespaces`); ``link.loss`` by nftables
+    netns: bool = False
+
+    def relay_link(self) -> Any:
+        """The ``LinkConfig`` of the relay to start, or None (no relay).
+
+        Without ``netns``: ``link`` as given (a relay whenever a link is asked for). With it the
+        veth's nftables rule does the loss, so the relay runs only for a delay or a jitter, and
+        loses nothing itself.
+        """
+        if self.link is None:
+            return None
+        if not self.netns:
+            return self.link
+        if self.link.delay == 0 and self.link.jitter == 0:
+            return None
+        from dataclasses import replace
+
+        return replace(self.link, loss=0.0)
+
+    def link_description(self) -> dict[str, Any] | None:
+        """What stands between plant and observer: ``{"delay_s", "jitter_s", "loss", "loss_by",
+        "netns", "relay"}``, or None for the plain graph (one host, no relay)."""
+        if self.link is None and not self.netns:
+            return None
+        delay = self.link.delay if self.link is not None else 0.0
+        jitter = self.link.jitter if self.link is not None else 0.0
+        loss = self.link.loss if self.link is not None else 0.0
+        return {"delay_s": delay, "jitter_s": jitter, "loss": loss,
+                "loss_by": None if loss == 0 else ("nftables" if self.netns else "relay"),
+                "netns": bool(self.netns), "relay": self.relay_link() is not None}
 
     def node_overrides(self) -> dict[str, dict[str, Any]]:
         """``{'plant': {...}, 'observer': {...}}``: the run's parameters on top of the case file.
@@ -258,6 +290,21 @@ class Graph:
         self.overrides_file = self.work_dir / "overrides.yaml"
         self.ready_file = self.work_dir / "recorder-ready.json"
         self.recorder_report_file = self.work_dir / "recorder-report.json"
+        #: a :class:`~.netns.LinkNamespaces` (``config.netns``): where each process runs
+        self.namespaces: Any = None
+
+    #: network namespace side of each process with ``config.netns``: the plant alone on side a,
+    #: the observer and everything that listens or relays beside it on side b
+    SIDES = {"plant": "a", "observer": "b", "link": "b", "recorder": "b"}
+
+    def _start(self, name: str, argv: list[str]) -> NodeProcess:
+        env = self.env
+        if self.namespaces is not None:
+            side = self.SIDES[name]
+            argv = self.namespaces.command(side, argv)
+            env = self.namespaces.environment(side, env)
+        self.processes[name] = process = _spawn(name, argv, env, self.work_dir)
+        return process
 
     def __enter__(self) -> Graph:
         return self
@@ -280,21 +327,21 @@ class Graph:
                 f"overrides={json.dumps(self.config.node_overrides())}"]
         if self.config.recorder_priority > 0:
             argv += ["--priority", str(self.config.recorder_priority)]
-        self.processes["recorder"] = _spawn("recorder", argv, self.env, self.work_dir)
+        self._start("recorder", argv)
 
     def start_node(self, name: str) -> None:
         if not self.overrides_file.exists():
             with open(self.overrides_file, "w", encoding="utf-8") as handle:
                 yaml.safe_dump(self.config.overrides(), handle, sort_keys=False)
         argv = [*node_command(name), *self._ros_args()]
-        if name == "observer" and self.config.link is not None:
+        relay = self.config.relay_link()
+        if name == "observer" and relay is not None:
             from .link import link_process_args, observer_remap_args
 
             priority = int(self.config.observer_parameters.get("realtime_priority", 0))
-            self.processes["link"] = _spawn("link", link_process_args(
-                self.config.link, self.config.mode, priority), self.env, self.work_dir)
+            self._start("link", link_process_args(relay, self.config.mode, priority))
             argv += observer_remap_args()
-        self.processes[name] = _spawn(name, argv, self.env, self.work_dir)
+        self._start(name, argv)
 
     def check_alive(self, optional: tuple[str, ...] = ()) -> list[str]:
         """Raise :class:`GraphError` if a process exited; those in ``optional`` are returned."""

@@ -91,10 +91,26 @@ class SweepConfig:
     out: str | None = None
     domain_ids: list[int] = field(default_factory=list)
     extra_params: list[str] = field(default_factory=list)
+    #: the link between plant and observer of every DDS run (a ``flexarm_bringup.link.
+    #: LinkConfig``, from :func:`~.run_options.link_options`), or None: no relay
+    link: Any = None
+    #: every DDS run with plant and observer in two network namespaces (``flexarm run --netns``)
+    netns: bool = False
+    #: SCHED_FIFO priority of the realtime runs' nodes (``flexarm run --priority``); 0: none
+    priority: int = 0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.mode == "offline" and (self.link is not None or self.netns):
+            raise ValueError("--link-delay, --link-jitter, --link-loss and --netns put a link "
+                             "between the plant and observer processes: use them with --mode "
+                             "lockstep|realtime")
+        if not 0 <= int(self.priority) <= 99:
+            raise ValueError(f"--priority must be in 0..99, got {self.priority}")
+        if self.priority and self.mode == "offline":
+            raise ValueError("--priority schedules the realtime runs' nodes: use it with "
+                             "--mode realtime")
         if self.repeats < 1:
             raise ValueError(f"repeats must be >= 1, got {self.repeats}")
         if self.variant is not None:
@@ -155,8 +171,20 @@ def aggregate(dt: float, runs: list[dict[str, Any]]) -> dict[str, Any]:
         values = [r[key] for r in runs if r.get(key) is not None]
         if values:
             record[key] = float(np.median(values))
+    faulted = [r for r in runs if r.get("faulted")]
+    record["faulted_fraction"] = len(faulted) / len(runs) if runs else 0.0
+    record["faults"] = {}
+    for r in faulted:
+        record["faults"][r["fault"]] = record["faults"].get(r["fault"], 0) + 1
     record["runs"] = runs
     return record
+
+
+def run_faulted(fault: str | None) -> bool:
+    """A run that ended on a fault (``flexarm run``'s ``fault``: the plant braked after a VM
+    stall, a node died, a timeout, no summary) rather than on its own dynamics: neither
+    converged nor a divergence of the loop. ``"diverged"`` is the loop's verdict, not a fault."""
+    return fault is not None and fault != "diverged"
 
 
 def run_repeated(point: RepeatedPoint) -> dict[str, Any]:
@@ -182,6 +210,9 @@ class DdsPoint:
     initial: str | None = None
     record_dir: str | None = None
     extra_params: tuple[str, ...] = ()
+    link: Any = None  # a LinkConfig: --link-delay/--link-jitter/--link-loss of every run
+    netns: bool = False
+    priority: int = 0  # realtime: --priority
 
 
 def run_command(point: DdsPoint, domain_id: int, record: str | None) -> list[str]:
@@ -206,6 +237,13 @@ def run_command(point: DdsPoint, domain_id: int, record: str | None) -> list[str
                  "-p", f"observer.initial_deflection={point.initial}"]
     for item in point.extra_params:
         argv += ["-p", item]
+    if point.link is not None:  # seconds and fractions, which flexarm run parses back exactly
+        argv += ["--link-delay", repr(point.link.delay), "--link-jitter", repr(point.link.jitter),
+                 "--link-loss", repr(point.link.loss)]
+    if point.netns:
+        argv += ["--netns"]
+    if point.priority and point.mode == "realtime":
+        argv += ["--priority", str(int(point.priority))]
     if record:
         argv += ["--record", record]
     return argv
@@ -227,18 +265,23 @@ def run_dds_once(point: DdsPoint, domain_id: int, index: int) -> dict[str, Any]:
         done = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
         return {"converged": False, "diverged": False, "error": f"timed out after {timeout:g} s",
-                "domain_id": domain_id}
+                "domain_id": domain_id, "fault": "sweep timeout", "faulted": True}
     try:
         summary = json.loads(done.stdout)
     except json.JSONDecodeError:
         tail = (done.stderr or "").strip().splitlines()[-5:]
         return {"converged": False, "diverged": False, "domain_id": domain_id,
-                "error": f"flexarm run exited {done.returncode}: " + " | ".join(tail)}
+                "error": f"flexarm run exited {done.returncode}: " + " | ".join(tail),
+                "fault": "no summary", "faulted": True, "returncode": done.returncode}
     out = {key: summary.get(key) for key in ("converged", "diverged", "settling_time_s",
                                              "switch_time_s", "final_tip_error_m",
                                              *TIMING_FIELDS)}
+    fault = summary.get("fault")
+    link = summary.get("link") or {}
     out.update({"domain_id": domain_id, "bag": record, "returncode": done.returncode,
-                "wall_time_s": time.monotonic() - started})
+                "wall_time_s": time.monotonic() - started, "fault": fault,
+                "fault_detail": summary.get("fault_detail"), "faulted": run_faulted(fault),
+                "measured_loss": link.get("measured_loss")})
     return out
 
 
@@ -348,12 +391,28 @@ class SweepResult:
     executor: str
     linear_scan: tuple[np.ndarray, np.ndarray] | None = None
 
+    def link(self) -> dict[str, Any] | None:
+        """The link of every DDS run, as ``flexarm run`` describes it
+        (``GraphConfig.link_description``), or None (no relay, no namespaces)."""
+        from .runner import GraphConfig
+
+        c = self.config
+        return GraphConfig(c.case, link=c.link, netns=c.netns).link_description()
+
+    def fault_counts(self) -> tuple[int, int]:
+        """``(runs, faulted runs)`` over every point."""
+        runs = [r for p in self.points for r in (p.get("runs") or [])]
+        return len(runs), sum(bool(r.get("faulted")) for r in runs)
+
     def to_dict(self) -> dict[str, Any]:
         c = self.config
+        runs, faulted = self.fault_counts()
         return {
             "case": c.case, "mode": c.mode, "actuation": c.actuation or "default",
             "variant": c.variant, "initial": c.initial, "duration_s": c.duration,
-            "repeats": c.repeats,
+            "repeats": c.repeats, "link": self.link(),
+            "priority": c.priority if c.mode == "realtime" else None,
+            "run_count": runs, "faulted_runs": faulted,
             "critical_sample_period_s": self.critical_sample_period_s,
             "bracket_s": list(self.bracket_s),
             "first_failed_s": self.first_failed_s,
@@ -434,7 +493,7 @@ def run_sweep(config: SweepConfig, executor=None, progress: ProgressBar | None =
         def make(dt: float):
             return DdsPoint(c.case, float(dt), c.mode, float(c.duration or 0.0), c.repeats,
                             c.actuation, c.variant, c.initial, record_dir,
-                            tuple(c.extra_params))
+                            tuple(c.extra_params), c.link, c.netns, c.priority)
         name = f"flexarm run x{pool.size} (domains {ids})"
 
     def map_fn(fn, items):
@@ -444,6 +503,8 @@ def run_sweep(config: SweepConfig, executor=None, progress: ProgressBar | None =
         def done(_i, rec):
             if progress is not None:
                 verdict = f"{rec['dt_s'] * 1e3:.4g} ms: {rec['converged_fraction']:.0%} conv."
+                if rec.get("faulted_fraction"):
+                    verdict += f", {rec['faulted_fraction']:.0%} faulted"
                 progress.step(verdict)
         return mapper.map(fn, items, on_done=done)
 
@@ -470,4 +531,4 @@ def _free_domain() -> int:
 
 
 __all__ = ["MODES", "ProgressBar", "SweepConfig", "SweepResult", "aggregate",
-           "parse_domain_ids", "parse_dt_range", "run_repeated", "run_sweep"]
+           "parse_domain_ids", "parse_dt_range", "run_faulted", "run_repeated", "run_sweep"]

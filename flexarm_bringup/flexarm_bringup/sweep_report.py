@@ -11,7 +11,7 @@ if TYPE_CHECKING:
     from .sweep import SweepResult
 
 #: Columns of :func:`sweep_table`.
-TABLE_HEADERS = ["dt (ms)", "role", "converged", "t_s (s)", "latency p50 (ms)",
+TABLE_HEADERS = ["dt (ms)", "role", "converged", "faults", "t_s (s)", "latency p50 (ms)",
                  "period p50 (ms)", "linear ln(rho)/dt (1/s)"]
 
 
@@ -19,13 +19,37 @@ def _ms(value: float | None) -> float | None:
     return None if value is None else value * 1e3
 
 
+def faults_text(point: dict[str, Any]) -> str:
+    """``-``, or the point's faulted runs by fault, e.g. ``1 plant fault``."""
+    faults = point.get("faults") or {}
+    if not faults:
+        return "-"
+    return ", ".join(f"{count} {name}" for name, count in sorted(faults.items()))
+
+
+def header_text(result: SweepResult) -> str:
+    """The line above the table: case, mode, actuation, link, priority, runs and faults."""
+    from .commands.run import link_text
+
+    c = result.config
+    runs, faulted = result.fault_counts()
+    text = (f"flexarm sweep: {c.case}, {c.mode}, actuation {c.actuation or 'default'}, "
+            f"link {link_text(result.link())}")
+    if c.mode == "realtime":
+        text += f", priority {c.priority or 'none'}"
+    text += (f" ({result.wall_time_s:.1f} s, {result.executor}); {runs} runs, {faulted} "
+             "faulted (counted as not converged, not as diverged)")
+    return text
+
+
 def sweep_table(result: SweepResult) -> tuple[list[list[Any]], list[str]]:
-    """One row per point: dt, role, repeats converged, settling time, latency and period p50
-    (ms), the linear loop's growth rate; and the headers."""
+    """One row per point: dt, role, repeats converged, faulted runs, settling time, latency and
+    period p50 (ms), the linear loop's growth rate; and the headers."""
     rows = []
     for p in result.points:
         rows.append([p["dt_s"] * 1e3, p.get("role"),
                      f"{p['converged_fraction'] * p['repeats']:.0f}/{p['repeats']}",
+                     faults_text(p),
                      p.get("settling_time_s"), _ms(p.get("latency_p50_s")),
                      _ms(p.get("period_p50_s")), p.get("linear_growth_1_s")])
     return rows, list(TABLE_HEADERS)
@@ -78,7 +102,11 @@ def plot_sweep(result: SweepResult, path: str | os.PathLike) -> None:
         axes[2].text(0.5, 0.5, "no loop timing (offline points)", ha="center",
                      va="center", transform=axes[2].transAxes, color="0.5")
     c = result.config
-    fig.suptitle(f"{c.case} sweep ({c.mode}, actuation {c.actuation or 'default'}): "
+    link = result.link()
+    link_note = "" if link is None else (
+        f", link {link['delay_s'] * 1e3:g}/{link['jitter_s'] * 1e3:g} ms "
+        f"{link['loss'] * 100:g} %{' netns' if link['netns'] else ''}")
+    fig.suptitle(f"{c.case} sweep ({c.mode}, actuation {c.actuation or 'default'}{link_note}): "
                  f"critical {'none' if crit is None else f'{crit * 1e3:.3f} ms'}")
     fig.tight_layout()
     fig.savefig(path)

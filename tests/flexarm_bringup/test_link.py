@@ -70,6 +70,31 @@ def test_model_is_keyed_by_seed_stream_and_sequence():
     assert other_seed != forward
 
 
+def test_a_resent_message_gets_a_draw_of_its_own():
+    """Lockstep re-sends an unanswered message with its sequence: a message the link dropped
+    once must not be dropped on every re-send (the loop would wait forever); the first
+    arrival's fate stays the one of (seed, stream, sequence)."""
+    config = LinkConfig(delay=0.001, loss=0.5, seed=3)
+    model = LinkModel(config)
+    line = DelayLine(model, clock=FakeClock())
+    dropped = [s for s in range(100) if model.draw("tip_measurement", s) is None]
+    assert dropped
+    for seq in dropped:
+        assert line.push("tip_measurement", seq, seq) is None  # the first arrival: as drawn
+    # re-sent until through: every one gets through within a few attempts (p = 0.5 each)
+    attempts = {}
+    for seq in dropped:
+        for attempt in range(1, 40):
+            if line.push("tip_measurement", seq, seq) is not None:
+                attempts[seq] = attempt
+                break
+    assert set(attempts) == set(dropped)
+    assert max(attempts.values()) > 1  # not simply "a repeat always passes"
+    counters = line.counters["tip_measurement"]
+    assert counters.repeated == sum(attempts.values())
+    assert model.draw("tip_measurement", dropped[0], 0) is None
+
+
 def test_zero_link_delivers_everything_at_once():
     model = LinkModel(LinkConfig())
     assert all(model.draw("tip_measurement", s) == 0.0 for s in range(1000))

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
+import subprocess
 import sys
 import time
 
@@ -87,6 +89,11 @@ def test_loss_ruleset_text():
             loss_ruleset("fxa1", bad)
     with pytest.raises(ValueError):
         loss_ruleset("fxa1", 1, "bursty")
+    # hundredths of a percent: a finer modulus; finer than that is refused
+    assert "numgen random mod 10000 < 50 counter drop" in loss_ruleset("fxa1", 0.5)
+    assert "mod 100 < 1 " in loss_ruleset("fxa1", 1.0)
+    with pytest.raises(ValueError, match="0.01 %"):
+        loss_ruleset("fxa1", 0.123)
 
 
 def test_addresses_are_checked_before_anything_is_made():
@@ -219,3 +226,108 @@ def test_lockstep_across_a_lossy_veth_equals_simulate(spawn, ros_env, tmp_path, 
     for key in ("theta", "phi", "theta_dot", "phi_dot"):
         assert abs(a[key] - b[key]) <= 1e-9, key
     assert max(abs(x - y) for x, y in zip(a["tip"], b["tip"])) <= 1e-9
+
+
+CLI = [sys.executable, "-m", "flexarm_bringup.cli"]
+
+
+def _own(pid: int) -> list[str]:
+    """Namespaces of ours made by process ``pid``."""
+    return [n for n in netns.namespaces() if n.startswith(f"{netns.PREFIX}-{pid}-")]
+
+
+def _run_json(output: str) -> dict:
+    return json.JSONDecoder().raw_decode(output, output.index("{\n"))[0]
+
+
+@needs_netns
+def test_stale_namespaces_of_dead_processes_are_removed():
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = f"{netns.PREFIX}-{dead.pid}-0-a"
+    live = f"{netns.PREFIX}-{os.getpid()}-999-a"  # this process is alive: left alone
+    for name in (stale, live):
+        subprocess.run(["ip", "netns", "add", name], check=True)
+    try:
+        removed = netns.remove_stale()
+        left = netns.namespaces()
+    finally:
+        for name in (stale, live):
+            subprocess.run(["ip", "netns", "delete", name], check=False)
+    assert stale in removed and stale not in left
+    assert live in left and live not in removed
+
+
+@needs_netns
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_flexarm_run_netns_lockstep_equals_simulate_and_leaves_nothing(spawn, ros_env,
+                                                                       tmp_path):
+    """``flexarm run --netns``: plant in namespace a, observer, monitor in b; the lockstep run
+    equals the offline loop and every namespace is gone afterwards."""
+    from flexarm_observer.simulation import simulate
+
+    dt, duration = 0.004, 1.0
+    started = time.monotonic()
+    child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", str(dt), "--mode", "lockstep",
+                   "--duration", str(duration), "--netns", "--json"], name="run")
+    assert child.wait(timeout=100) == 0, child.output()[-3000:]
+    wall = time.monotonic() - started
+    run = _run_json(child.output())
+    assert _own(child.pid) == []
+    offline = simulate(*load_case("fig8"), sample_period=dt, duration=duration).summary_dict()
+    assert run["samples"] == offline["samples"] == round(duration / dt)
+    a, b = run["final_state"], offline["final_state"]
+    for key in ("theta", "phi", "theta_dot", "phi_dot"):
+        assert abs(a[key] - b[key]) <= 1e-9, key
+    assert run["fault"] is None and run["converged"] == offline["converged"]
+    link = run["link"]
+    assert link["netns"] and not link["relay"] and link["loss_by"] is None
+    assert link["namespaces"]["plant"].endswith("(10.231.0.1)")
+    assert link["namespaces"]["observer"].endswith("(10.231.0.2)")
+    # the samples crossed the veth: at least one packet per measurement each way
+    for side in ("plant_side", "observer_side"):
+        assert link["veth"][side]["tx_packets"] >= run["samples"], link["veth"]
+    print(f"\nflexarm run --netns lockstep, fig8 dt {dt * 1e3:g} ms, {duration:g} s: "
+          f"{run['samples']} samples, final state = simulate to 1e-9, wall {wall:.1f} s, "
+          f"veth {link['veth']}")
+
+
+def _wait_running(child, timeout: float = 60.0) -> list[str]:
+    """The child's namespaces, once the loop runs (packets keep crossing the veth)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert child.poll() is None, child.output()[-3000:]
+        names = _own(child.pid)
+        plant_side = [n for n in names if n.endswith("-a")]
+        if plant_side:
+            done = subprocess.run(["ip", "-n", plant_side[0], "-json", "-s", "link", "show"],
+                                  capture_output=True, text=True, check=False)
+            if done.returncode == 0 and any(
+                    d["ifname"] != "lo" and d["stats64"]["tx"]["packets"] > 2000
+                    for d in json.loads(done.stdout or "[]")):
+                return names
+        time.sleep(0.2)
+    raise AssertionError(f"the loop did not start: {child.output()[-3000:]}")
+
+
+@needs_netns
+@pytest.mark.integration
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_an_interrupted_netns_run_removes_its_namespaces(spawn, ros_env, tmp_path, signame):
+    import signal
+
+    child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", "0.001", "--mode", "lockstep",
+                   "--duration", "30", "--netns", "--link-loss", "1%", "--json"], name="run")
+    names = _wait_running(child)
+    assert len(names) == 2
+    os.kill(child.pid, getattr(signal, signame))
+    assert child.wait(timeout=60) == 130, child.output()[-3000:]
+    run = _run_json(child.output())
+    assert run["fault"] == "interrupted" and run["final_state"] is not None
+    assert run["link"]["loss_by"] == "nftables"
+    left = netns.namespaces()
+    assert not set(names) & set(left) and _own(child.pid) == []
+    # no process of the run is left in the host's namespace either
+    assert not any(p.poll() is None for p in [child.proc])

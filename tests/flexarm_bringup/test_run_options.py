@@ -9,7 +9,7 @@ import time
 import pytest
 
 from flexarm_bringup.commands.run import exit_code
-from flexarm_bringup.run_options import RunOptionError, check_parameter
+from flexarm_bringup.run_options import RunOptionError, check_netns, check_parameter, link_options
 
 CLI = [sys.executable, "-m", "flexarm_bringup.cli"]
 
@@ -83,6 +83,10 @@ def _run(args, tmp_path, timeout=60.0):
     ["--duration", "-1"],
     ["--priority", "100"],
     ["--param", "plant_damping_ratio=1"],
+    ["--link-delay", "2 parsecs"],
+    ["--link-loss", "100%"],
+    ["--link-jitter=-1ms"],
+    ["--netns", "--foxglove"],
 ])
 def test_bad_options_exit_2_with_one_line_before_anything_starts(tmp_path, args):
     proc, _ = _run(args, tmp_path)
@@ -106,3 +110,27 @@ def test_help_documents_the_exit_codes():
     for code in ("0 ", "2 ", "3 ", "4 ", "5 ", "130"):
         assert f"\n  {code}" in proc.stdout, code
     assert '"fault"' in proc.stdout and "--keep-logs" in proc.stdout
+
+
+def test_link_options_parse_once_for_run_and_sweep():
+    assert link_options(None, None, None) is None  # no relay
+    link = link_options("2ms", "500us", "1%")
+    assert (link.delay, link.jitter, link.loss) == (0.002, 0.0005, 0.01)
+    assert link_options(None, None, "0.02").delay == 0.0
+    # what flexarm sweep passes on (repr of the parsed values) parses back to the same link
+    assert link_options(repr(link.delay), repr(link.jitter), repr(link.loss)) == link
+    for args, option in ((("x", None, None), "--link-delay"), ((None, "1 s s", None),
+                         "--link-jitter"), ((None, None, "150%"), "--link-loss")):
+        with pytest.raises(RunOptionError, match=option):
+            link_options(*args)
+    with pytest.raises(RunOptionError, match="in \\[0, 10\\] s"):
+        link_options("11s", None, None)
+
+
+def test_netns_unavailable_is_one_line(monkeypatch):
+    from flexarm_bringup import netns
+
+    check_netns(False)  # not asked: not probed
+    monkeypatch.setattr(netns, "unavailable", lambda: "needs root (network namespaces)")
+    with pytest.raises(RunOptionError, match=r"^--netns: needs root \(network namespaces\)$"):
+        check_netns(True)

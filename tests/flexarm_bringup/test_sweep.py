@@ -15,10 +15,12 @@ from flexarm_bringup.sweep import (
     DdsPoint,
     ProgressBar,
     SweepConfig,
+    SweepResult,
     aggregate,
     parse_domain_ids,
     parse_dt_range,
     run_command,
+    run_faulted,
     run_sweep,
 )
 from flexarm_observer.simulation import simulate
@@ -76,6 +78,81 @@ def test_dds_run_command_maps_the_options():
     assert "--actuation-delay 0.004" in " ".join(run_command(point, 77, "/tmp/x"))
     with pytest.raises(ValueError):
         run_command(DdsPoint("fig8", 0.004, "realtime", 8.0, actuation="zoh"), 77, None)
+
+
+def test_link_netns_and_priority_go_to_every_dds_run():
+    from flexarm_bringup.cli import build_parser
+    from flexarm_bringup.run_options import link_options
+
+    link = link_options("1ms", "0.3ms", "1%")
+    point = DdsPoint("fig8", 0.004, "realtime", 8.0, actuation="delay:0.012", link=link,
+                     netns=True, priority=20)
+    argv = run_command(point, 77, None)
+    # the child's own parser and link parser read back exactly the link asked for
+    args = build_parser().parse_args(argv[3:])
+    assert link_options(args.link_delay, args.link_jitter, args.link_loss) == link
+    assert args.netns and args.priority == 20
+    lockstep = run_command(DdsPoint("fig8", 0.004, "lockstep", 8.0, priority=20), 77, None)
+    assert "--priority" not in lockstep and "--link-delay" not in lockstep
+    assert "--netns" not in lockstep
+
+
+def test_link_options_are_refused_offline():
+    from flexarm_bringup.run_options import link_options
+
+    link = link_options("1ms", None, None)
+    for kwargs in ({"link": link}, {"netns": True}, {"priority": 20}):
+        with pytest.raises(ValueError, match="--mode"):
+            SweepConfig("fig8", [0.004], **kwargs)
+    with pytest.raises(ValueError, match="priority"):
+        SweepConfig("fig8", [0.004], mode="realtime", priority=100)
+    assert SweepConfig("fig8", [0.004], mode="lockstep", link=link, netns=True).link == link
+
+
+@pytest.mark.parametrize("args", [
+    ["--mode", "offline", "--link-loss", "1%"],
+    ["--mode", "offline", "--netns"],
+    ["--mode", "offline", "--priority", "20"],
+    ["--mode", "lockstep", "--link-delay", "soon"],
+    ["--mode", "lockstep", "--link-loss", "1.5"],
+])
+def test_bad_link_options_exit_2_before_any_point(args, tmp_path):
+    done = subprocess.run(
+        [sys.executable, "-m", "flexarm_bringup.cli", "sweep", "--case", "fig8", "--dt-range",
+         "0.004:0.004:0.001", "--out", str(tmp_path / "out"), *args],
+        capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("flexarm sweep: error: "), done.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_faulted_run_is_neither_converged_nor_diverged():
+    runs = [{"converged": True, "diverged": False, "settling_time_s": 5.0, "fault": None},
+            {"converged": False, "diverged": False, "settling_time_s": None,
+             "fault": "plant fault"},
+            {"converged": False, "diverged": True, "settling_time_s": None, "fault": "diverged"}]
+    for r in runs:
+        r["faulted"] = run_faulted(r["fault"])
+    rec = aggregate(0.004, runs)
+    assert rec["converged_fraction"] == pytest.approx(1 / 3)  # over every run, as before
+    assert rec["faulted_fraction"] == pytest.approx(1 / 3)
+    assert rec["diverged_fraction"] == pytest.approx(1 / 3)
+    assert rec["faults"] == {"plant fault": 1}
+    assert not run_faulted(None) and not run_faulted("diverged")
+    assert run_faulted("plant fault") and run_faulted("observer died")
+    config = SweepConfig("fig8", [0.004], mode="realtime", priority=20)
+    result = SweepResult(config, None, (None, None), None, None, [], [rec], 1.0, "test")
+    rows, headers = result.table()
+    assert rows[0][headers.index("faults")] == "1 plant fault"
+    assert rows[0][headers.index("converged")] == "1/3"
+    data = result.to_dict()
+    assert (data["run_count"], data["faulted_runs"], data["priority"]) == (3, 1, 20)
+    assert data["points"][0]["faulted_fraction"] == pytest.approx(1 / 3)
+    assert data["link"] is None
+    from flexarm_bringup.sweep_report import header_text
+
+    assert "3 runs, 1 faulted" in header_text(result)
 
 
 def test_progress_bar_shows_an_eta():
@@ -167,3 +244,40 @@ def test_cli_writes_json_table_and_png(tmp_path):
     assert "ETA" in done.stderr
     assert (out / "sweep.png").stat().st_size > 0
     assert json.loads((out / "sweep.json").read_text())["points"] == data["points"]
+
+
+#: Fig 8 at 4 ms converges within 8 s (t_s 5.18 s offline); at 13.9 ms it diverges early.
+FIG8_POINTS = "0.004:0.0139:0.0099"
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_lockstep_sweep_through_a_lossy_relay_gives_the_offline_verdicts(ros_env, tmp_path):
+    """Lockstep over the relay with 1 ms delay and 1 % loss: the plant re-sends what was lost
+    (a short resend timeout keeps the run quick) and every re-send gets a draw of its own, so
+    the loop is the offline loop: same verdicts, same settling time."""
+    out = tmp_path / "sweep"
+    done = subprocess.run(
+        [sys.executable, "-m", "flexarm_bringup.cli", "sweep", "--case", "fig8", "--dt-range",
+         FIG8_POINTS, "--mode", "lockstep", "--duration", "8", "--no-bisect", "--no-windows",
+         "--link-delay", "1ms", "--link-loss", "1%", "-p", "plant.command_timeout=0.05",
+         "--domain-ids", ros_env["ROS_DOMAIN_ID"], "--out", str(out), "--json"],
+        env=ros_env, capture_output=True, text=True, timeout=110)
+    assert done.returncode == 0, done.stderr[-3000:]
+    data = json.loads(done.stdout)
+    assert data["link"] == {"delay_s": 0.001, "jitter_s": 0.0, "loss": 0.01, "loss_by": "relay",
+                            "netns": False, "relay": True}
+    assert json.loads((out / "sweep.json").read_text())["link"] == data["link"]
+    offline = run_sweep(SweepConfig("fig8", parse_dt_range(FIG8_POINTS), duration=8.0,
+                                    bisect=False, windows=False))
+    assert {round(p["dt_s"], 9): p["converged"] for p in data["points"]} == _verdicts(offline)
+    assert set(_verdicts(offline).values()) == {True, False}
+    runs = [r for p in data["points"] for r in p["runs"]]
+    assert data["faulted_runs"] == 0 and all(r["fault"] in (None, "diverged") for r in runs)
+    # the relay did drop messages (every one re-sent and through)
+    assert sum(r["measured_loss"] for r in runs) > 0
+    for a, b in zip(offline.points, data["points"], strict=True):
+        if a["converged"]:
+            assert b["settling_time_s"] == pytest.approx(a["settling_time_s"], abs=1e-6)
+    print(f"\nlockstep sweep through the relay: {data['wall_time_s']:.1f} s, measured loss "
+          f"{[r['measured_loss'] for r in runs]}")

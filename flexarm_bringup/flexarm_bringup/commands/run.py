@@ -40,6 +40,21 @@ def exit_code(fault: str | None) -> int:
     return EXIT_FAULT
 
 
+def link_text(link: dict | None) -> str:
+    """One line for a link description (``GraphConfig.link_description``), e.g. in a header."""
+    if link is None:
+        return "none"
+    text = (f"delay {link['delay_s'] * 1e3:g} ms, jitter {link['jitter_s'] * 1e3:g} ms, "
+            f"loss {link['loss'] * 100:g} %")
+    if link.get("loss_by"):
+        text += f" ({link['loss_by']})"
+    if link.get("netns"):
+        text += ", netns"
+    if link.get("measured_loss") is not None:
+        text += f"; measured loss {link['measured_loss'] * 100:.2f} %"
+    return text
+
+
 def register(subparsers) -> None:
     import argparse
 
@@ -75,13 +90,7 @@ def register(subparsers) -> None:
                    help="realtime: the plant applies each command S after its measurement and "
                         "the observer models it (loop_variant delay_compensated); default "
                         "0.012")
-    p.add_argument("--link-delay", default=None, metavar="T",
-                   help="put a relay between plant and observer (ros2 run flexarm_bringup link) "
-                        "with this mean one-way delay, e.g. 2ms (docs/network.md)")
-    p.add_argument("--link-jitter", default=None, metavar="T",
-                   help="standard deviation of the relay's delay, e.g. 0.5ms (normal)")
-    p.add_argument("--link-loss", default=None, metavar="P",
-                   help="fraction of control messages the relay drops, e.g. 1%%")
+    add_link_options(p)
     p.add_argument("--plot", metavar="PNG",
                    help="plot the received joint and tip angles (paper style); an existing file "
                         "is refused unless --force")
@@ -97,6 +106,24 @@ def register(subparsers) -> None:
                         "(default 8765; the foxglove_bridge node beside the graph)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_run)
+
+
+def add_link_options(p) -> None:
+    """``--link-delay``, ``--link-jitter``, ``--link-loss``, ``--netns``: the options of the link
+    between plant and observer, the same for ``flexarm run`` and ``flexarm sweep`` (parsed by
+    :func:`~..run_options.link_options`)."""
+    p.add_argument("--link-delay", default=None, metavar="T",
+                   help="put a relay between plant and observer (ros2 run flexarm_bringup link) "
+                        "with this mean one-way delay, e.g. 2ms (docs/network.md)")
+    p.add_argument("--link-jitter", default=None, metavar="T",
+                   help="standard deviation of the relay's delay, e.g. 0.5ms (normal)")
+    p.add_argument("--link-loss", default=None, metavar="P",
+                   help="fraction of control messages the relay drops, e.g. 1%%; with --netns "
+                        "the fraction of UDP packets nftables drops on the veth, each way")
+    p.add_argument("--netns", action="store_true",
+                   help="plant in one network namespace, observer (and relay, recorder, "
+                        "monitor) in another, joined by a veth with addresses 10.231.0.1/.2 "
+                        "(root, ip, nft; docs/network.md); removed at the end")
 
 
 def _parse_params(items: list[str]) -> tuple[dict, dict]:
@@ -145,7 +172,7 @@ class Progress:
 def build_config(args):
     """The run's :class:`~..graph.GraphConfig` from checked options (no process started)."""
     from ..graph import GraphConfig
-    from ..run_options import check_options, check_overrides
+    from ..run_options import check_options, check_overrides, link_options
 
     check_options(args)
     plant, observer = _parse_params(args.param)
@@ -166,12 +193,8 @@ def build_config(args):
                          record_storage=args.storage, recorder_priority=recorder_priority)
     if args.actuation_delay is not None:
         config.actuation_delay = args.actuation_delay
-    if any(v is not None for v in (args.link_delay, args.link_jitter, args.link_loss)):
-        from ..link import LinkConfig, parse_fraction, parse_seconds
-
-        config.link = LinkConfig(delay=parse_seconds(args.link_delay or "0"),
-                                 jitter=parse_seconds(args.link_jitter or "0"),
-                                 loss=parse_fraction(args.link_loss or "0"))
+    config.link = link_options(args.link_delay, args.link_jitter, args.link_loss)
+    config.netns = bool(args.netns)
     checked = check_overrides(config.node_overrides(), args.case)
     config.plant_parameters = {k: checked["plant"][k] for k in plant}
     config.observer_parameters = {k: checked["observer"][k] for k in observer}
@@ -220,12 +243,15 @@ def cmd_run(args) -> int:
              "interrupted": result.interrupted, "fault": result.fault,
              "fault_detail": result.fault_detail,
              "warnings": result.warnings, "bag": args.record, "plot": args.plot,
+             "link": result.link,
              "nodes": {k: v for k, v in result.reports.items() if isinstance(v, dict)}}
     if args.json:
         print_json({**summary, **extra})
     else:
         print_mapping(summary, title=f"flexarm run: {args.case}, {args.mode}")
         print(f"  fault  {result.fault or '-'}")
+        if result.link is not None:
+            print(f"  link  {link_text(result.link)}")
         if work_dir:
             print(f"  logs  {work_dir}")
         if args.record:

@@ -43,6 +43,13 @@ def register(subparsers) -> None:
     p.add_argument("--param", "-p", action="append", default=[], metavar="NODE.NAME=VALUE",
                    help="DDS points: extra node parameter passed to flexarm run")
     p.add_argument("--record", action="store_true", help="DDS points: record a bag per run")
+    p.add_argument("--priority", type=int, default=0, metavar="N",
+                   help="realtime points: SCHED_FIFO priority of each run's nodes (flexarm run "
+                        "--priority; lockstep ignores it); 0 = normal scheduling")
+    from .run import add_link_options
+
+    add_link_options(p.add_argument_group(
+        "link (DDS points; passed to every flexarm run, see flexarm run --help)"))
     p.add_argument("--out", default=None, metavar="DIR",
                    help="write sweep.json, sweep.png (and the bags) here")
     p.add_argument("--jitter-map", action="store_true",
@@ -61,13 +68,18 @@ def cmd_sweep(args) -> int:
         from .jitter import jitter_map_from_sweep
 
         return jitter_map_from_sweep(args)
+    from ..run_options import check_netns, link_options
+
     dts = parse_dt_range(args.dt_range)
+    link = link_options(args.link_delay, args.link_jitter, args.link_loss)
     config = SweepConfig(
         case=args.case, dts=dts, mode=args.mode, actuation=args.actuation, variant=args.variant,
         initial=args.initial, duration=args.duration, repeats=args.repeats,
         tolerance=args.tolerance, bisect=not args.no_bisect, windows=not args.no_windows,
         record=args.record, out=args.out, extra_params=list(args.param),
-        domain_ids=parse_domain_ids(args.domain_ids) if args.domain_ids else [])
+        domain_ids=parse_domain_ids(args.domain_ids) if args.domain_ids else [],
+        link=link, netns=bool(args.netns), priority=args.priority)
+    check_netns(config.netns)  # before any point runs
     if args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
     if config.mode != "offline" and args.scheduler:
@@ -101,8 +113,9 @@ def cmd_sweep(args) -> int:
         print_json(record)
         return 0
     rows, headers = result.table()
-    print(f"flexarm sweep: {config.case}, {config.mode}, actuation "
-          f"{config.actuation or 'default'} ({result.wall_time_s:.1f} s, {result.executor})")
+    from ..sweep_report import header_text
+
+    print(header_text(result))
     print_table(rows, headers)
     crit = result.critical_sample_period_s
     lo, hi = result.bracket_s
