@@ -128,7 +128,8 @@ def measured_link(config: GraphConfig, reports: Mapping[str, Any],
     ``measured_loss``: messages the relay dropped over messages it received (both control
     topics; a lockstep re-send counts again), or, for loss by nftables, UDP packets dropped
     over UDP packets out of the veth on both sides (``nft``: the rule's counters; discovery,
-    ``plant_state`` and re-sent packets included).
+    ``plant_state`` and re-sent packets included). Realtime across namespaces with a relay,
+    ``tip_measurement_loss``: measurements the plant sent that never reached the relay.
     """
     info = config.link_description()
     if info is None:
@@ -142,6 +143,13 @@ def measured_link(config: GraphConfig, reports: Mapping[str, Any],
         dropped = sum(int(v.get("dropped", 0)) for v in streams.values())
         if info["loss_by"] == "relay" and received:
             info["measured_loss"] = dropped / received
+        plant = reports.get("plant") if isinstance(reports.get("plant"), dict) else {}
+        sent = plant.get("measurements")
+        arrived = (streams.get("tip_measurement") or {}).get("received")
+        if config.netns and sent and arrived is not None and config.mode == "realtime":
+            # every measurement the plant sent that did not reach the relay across the veth
+            # (realtime: each sent once, best effort)
+            info["tip_measurement_loss"] = max(0, int(sent) - int(arrived)) / int(sent)
     if nft is not None:
         info["nftables"] = {k: dict(v) for k, v in nft.items()}
         packets = sum(v["udp_packets"] for v in nft.values())

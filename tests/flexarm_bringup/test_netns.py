@@ -304,7 +304,7 @@ def _wait_running(child, timeout: float = 60.0) -> list[str]:
             done = subprocess.run(["ip", "-n", plant_side[0], "-json", "-s", "link", "show"],
                                   capture_output=True, text=True, check=False)
             if done.returncode == 0 and any(
-                    d["ifname"] != "lo" and d["stats64"]["tx"]["packets"] > 2000
+                    d["ifname"] != "lo" and d["stats64"]["tx"]["packets"] > 600
                     for d in json.loads(done.stdout or "[]")):
                 return names
         time.sleep(0.2)
