@@ -18,6 +18,7 @@ Process orchestration only (no rclpy in this module):
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import shutil
@@ -191,6 +192,9 @@ def _spawn(name: str, argv: list[str], env: Mapping[str, str], log_dir: Path) ->
 #: dt = 4 ms and 5.73 s at 1 ms with it (5.18 s and 5.49 s without any delay).
 REALTIME_ACTUATION_DELAY = 0.012
 
+#: The realtime plant's default measurement rate (its parameter ``measurement_rate_hz``).
+DEFAULT_MEASUREMENT_RATE_HZ = 1000.0
+
 
 @dataclass
 class GraphConfig:
@@ -267,9 +271,43 @@ class GraphConfig:
             plant["actuation_delay"] = float(self.actuation_delay)
             observer["actuation_delay"] = float(self.actuation_delay)
             observer["loop_variant"] = "delay_compensated"
+        if self.mode == "realtime" and self.sample_period is not None:
+            self._align_plant_grid(plant, observer)
         plant.update(self.plant_parameters)
         observer.update(self.observer_parameters)
         return {"plant": plant, "observer": observer}
+
+    def _align_plant_grid(self, plant: dict[str, Any], observer: dict[str, Any]) -> None:
+        """Realtime: put ``sample_period`` on the plant's measurement grid.
+
+        The observer samples the measurements stamped on its grid ``t_0 + k dt``; with the
+        plant's default 1 kHz grid a period that is not a whole number of milliseconds never
+        lands on a stamp (every sample would be off the grid). Unless the plant's rate or step
+        is given, the grid becomes ``dt / n``, ``n`` the smallest whole number of steps of at
+        most 1 ms that divides ``dt`` in ns (measurements on every step), and the actuation
+        delay is rounded up to whole steps, for plant and observer alike, so that the observer
+        models the delay the plant applies.
+        """
+        given = set(self.plant_parameters)
+        if given & {"measurement_rate_hz", "integration_step"}:
+            return
+        dt_ns = int(round(float(self.sample_period) * 1e9))  # type: ignore[arg-type]
+        default_ns = int(round(1e9 / DEFAULT_MEASUREMENT_RATE_HZ))
+        if dt_ns % default_ns == 0:
+            return  # a whole number of default steps: the default grid has it
+        # the fewest steps of at most 1 ms that divide dt exactly in ns (plant stamps and the
+        # observer's grid both count whole ns: a remainder would drift off the grid)
+        first = max(1, -(-dt_ns // default_ns))
+        n = next((k for k in range(first, 20 * first + 1) if dt_ns % k == 0), first)
+        step = dt_ns / n * 1e-9
+        plant["integration_step"] = step
+        plant["measurement_rate_hz"] = 1.0 / step
+        delay = plant.get("actuation_delay")
+        if delay and "actuation_delay" not in given:
+            aligned = math.ceil(float(delay) / step - 1e-6) * step
+            plant["actuation_delay"] = aligned
+            if "actuation_delay" not in self.observer_parameters:
+                observer["actuation_delay"] = aligned
 
     def overrides(self) -> dict[str, dict[str, Any]]:
         """The second parameter file (``/**/<node>`` sections, which win over the case file's)."""

@@ -58,6 +58,28 @@ def test_overrides_match_what_the_nodes_get():
     assert plain["observer"] == {"timing_mode": "realtime", "use_sim_time": False}
 
 
+def test_a_realtime_period_off_the_millisecond_grid_gets_a_plant_grid_of_its_own():
+    from flexarm_bringup.graph import GraphConfig
+
+    whole = GraphConfig(case="fig8", sample_period=0.004).node_overrides()["plant"]
+    assert "integration_step" not in whole and "measurement_rate_hz" not in whole
+    overrides = GraphConfig(case="fig8", sample_period=0.01228).node_overrides()
+    plant, observer = overrides["plant"], overrides["observer"]
+    step = plant["integration_step"]
+    # 12.28 ms = 16 steps of 767,500 ns (13, 14 and 15 steps do not divide it in whole ns)
+    assert round(step * 1e9) == 767_500 and round(step * 1e9) * 16 == 12_280_000
+    assert plant["measurement_rate_hz"] == pytest.approx(1 / step)
+    # the 12 ms delay rounded up to whole steps, the same for the observer's model
+    assert plant["actuation_delay"] == observer["actuation_delay"] == pytest.approx(16 * step)
+    given = GraphConfig(case="fig8", sample_period=0.01228,
+                        plant_parameters={"measurement_rate_hz": 2000.0}).node_overrides()
+    assert given["plant"]["measurement_rate_hz"] == 2000.0
+    assert "integration_step" not in given["plant"]
+    assert given["plant"]["actuation_delay"] == 0.012
+    lockstep = GraphConfig(case="fig8", mode="lockstep", sample_period=0.01228).node_overrides()
+    assert "integration_step" not in lockstep["plant"]
+
+
 def test_environment_is_kept_whole_and_local(monkeypatch):
     from flexarm_bringup.graph import graph_environment
 
