@@ -207,14 +207,24 @@ def _design_for(spec: PointSpec):
     from .controller import ControllerDesign
     from .simulation import _resolve
 
-    key = (spec.case, spec.variant, spec.initial, spec.damping, spec.controller_params)
+    delay = _fixed_delay(spec.actuation)
+    key = (spec.case, spec.variant, spec.initial, spec.damping, spec.controller_params, delay)
     if key not in _DESIGNS:
         arm_case, params = _resolve(spec.case, spec.controller_params, spec.damping,
                                     spec.initial)
         if spec.variant is not None:
             params = replace(params, variant=LoopVariant(spec.variant))
+        if delay is not None:  # the observer is told the plant's delay, as flexarm run does
+            params = replace(params, actuation_delay=delay)
         _DESIGNS[key] = (arm_case, params, ControllerDesign.from_case(arm_case, params))
     return _DESIGNS[key]
+
+
+def _fixed_delay(actuation: str | None) -> float | None:
+    """The delay S (s) of an actuation spelled ``delay:S``, else None."""
+    if actuation is None or not actuation.startswith("delay:"):
+        return None
+    return float(actuation.partition(":")[2])
 
 
 def actuation_model(spec: PointSpec):

@@ -177,3 +177,22 @@ def test_delay_sampler_rejects_bad_input():
         DelaySampler("empirical")
     with pytest.raises(ValueError):
         DelaySampler("uniform", jitter=-1.0)
+
+
+def test_a_fixed_delay_point_tells_the_observer_the_delay():
+    """``delay:S`` offline: the plant applies each command S late and the observer's loop
+    models S (the delay_compensated loop), exactly as ``simulate(actuation_delay=S)``."""
+    from dataclasses import replace
+
+    from flexarm_observer.boundary import PointSpec, run_point
+    from flexarm_observer.config import LoopVariant
+    from flexarm_plant.actuation import FixedDelay
+
+    arm_case, params = load_case("fig8")
+    point = run_point(PointSpec(arm_case, 0.004, 8.0, variant="delay_compensated",
+                                actuation="delay:0.012"))
+    params = replace(params, variant=LoopVariant.DELAY_COMPENSATED, actuation_delay=0.012)
+    reference = simulate(arm_case, params, sample_period=0.004, duration=8.0,
+                         actuation=FixedDelay(0.012))
+    assert point["converged"] and reference.converged
+    assert point["settling_time_s"] == reference.settling_time_s
