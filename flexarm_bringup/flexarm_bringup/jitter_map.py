@@ -7,6 +7,12 @@ Actuation models (what a command's delay after its sample is, per sample, in s):
   arrives later (a fixed actuation delay that jitter above it still reaches);
 * ``on-arrival``: ``L``, the command acts when it arrives.
 
+A model may name the observer's loop variant after a ``+`` (``on-arrival+instant_corrected``,
+``delay:0.002+delay_compensated``); without one it runs ``variant`` (the map's, default the
+case's). So one map compares loops at the same seeds. A ``delay:D`` model with a loop that
+predicts over a fixed actuation delay (``delay_compensated``) sets the observer's
+``actuation_delay`` to ``D``.
+
 The latency ``L`` is ``base + jitter * X`` with ``X`` from a parametric distribution
 (:class:`flexarm_observer.boundary.DelaySampler`: uniform, exponential or a two-point
 ``bernoulli``), or drawn from a measured histogram (a bag's command latencies; then the map has
@@ -30,6 +36,14 @@ from typing import Any
 import numpy as np
 
 from flexarm_observer.boundary import DelaySampler, PointSpec, run_point
+from flexarm_observer.config import LoopVariant
+from flexarm_observer.loops import loop_for
+
+
+def split_model(model: str) -> tuple[str, str | None]:
+    """``"ACTUATION[+VARIANT]"`` -> ``(actuation, variant or None)``."""
+    actuation, _, variant = model.partition("+")
+    return actuation.strip(), (variant.strip() or None)
 
 
 def parse_range(text: str, what: str) -> list[float]:
@@ -89,11 +103,18 @@ class JitterMapConfig:
     mean_square: bool = False
 
     def __post_init__(self) -> None:
-        for model in self.models:
+        for spelling in self.models:
+            model, variant = split_model(spelling)
             if model not in ("zoh", "on-arrival") and not model.startswith("delay:"):
-                raise ValueError(f"model must be zoh, on-arrival or delay:S, got {model!r}")
+                raise ValueError(f"model must be zoh, on-arrival or delay:S[+VARIANT], got "
+                                 f"{spelling!r}")
             if model.startswith("delay:") and not float(model.partition(":")[2]) >= 0:
                 raise ValueError(f"{model}: the delay must be >= 0 s")
+            if variant is not None:
+                try:
+                    LoopVariant(variant)
+                except ValueError:
+                    raise ValueError(f"{spelling}: unknown loop variant {variant!r}") from None
         if self.samples < 1:
             raise ValueError("samples must be >= 1")
         if self.duration is None:
@@ -101,6 +122,7 @@ class JitterMapConfig:
 
     def sampler(self, model: str, jitter: float) -> DelaySampler | None:
         """The per-sample delay of ``model`` at ``jitter`` (``None``: zoh)."""
+        model = split_model(model)[0]
         if model == "zoh":
             return None
         floor = float(model.partition(":")[2]) if model.startswith("delay:") else 0.0
@@ -111,7 +133,23 @@ class JitterMapConfig:
                             probability=self.probability, floor=floor, quantum=self.quantum)
 
     def rows(self, model: str) -> list[float]:
-        return [0.0] if model == "zoh" or self.latencies else list(self.jitters)
+        return [0.0] if split_model(model)[0] == "zoh" or self.latencies else list(self.jitters)
+
+    def variant_of(self, model: str) -> str | None:
+        """The loop variant ``model`` runs (None: the case's)."""
+        return split_model(model)[1] or self.variant
+
+    def controller_params_of(self, model: str, case_params):
+        """The observer's parameters for ``model``: a fixed-delay prediction predicts over the
+        model's delay."""
+        actuation, _ = split_model(model)
+        variant = self.variant_of(model)
+        spec = loop_for(variant if variant is not None else case_params.variant)
+        if actuation.startswith("delay:") and spec.predictive and not spec.reported_instants:
+            from dataclasses import replace
+
+            return replace(case_params, actuation_delay=float(actuation.partition(":")[2]))
+        return case_params
 
 
 def _specs(config: JitterMapConfig):
@@ -127,9 +165,10 @@ def _specs(config: JitterMapConfig):
                 for seed in seeds:
                     cells.append(((model, jitter, dt), PointSpec(
                         case=arm_case, sample_period=float(dt),
-                        duration=float(config.duration or 0.0), variant=config.variant,
-                        initial=config.initial, delays=sampler, seed=seed,
-                        controller_params=case_params)))
+                        duration=float(config.duration or 0.0),
+                        variant=config.variant_of(model), initial=config.initial,
+                        delays=sampler, seed=seed,
+                        controller_params=config.controller_params_of(model, case_params))))
     return cells
 
 
@@ -166,7 +205,10 @@ def run_jitter_map(config: JitterMapConfig, executor, progress=None) -> dict[str
                                               controller_params=case_params))
     dt_min, dt_max = min(config.dts), max(config.dts)
     maps: list[dict[str, Any]] = []
+    row_variant: dict[int, LoopVariant] = {}
     for model in config.models:
+        named = config.variant_of(model)
+        variant = LoopVariant(named) if named is not None else params.variant
         rows: list[dict[str, Any]] = []
         for jitter in config.rows(model):
             sampler = config.sampler(model, jitter)
@@ -180,10 +222,10 @@ def run_jitter_map(config: JitterMapConfig, executor, progress=None) -> dict[str
                         "settling_time_mean_s": float(np.mean(settled)) if settled else None}
                 if sampler is not None:
                     cell["mean_delay_s"] = sampler.mean()
-                    if config.mean_square:
+                    if config.mean_square and loop_for(variant).has_linear_loop:
                         delays, weights = quadrature(sampler, dt)
                         cell["mean_square_growth_1_s"] = mean_square_growth(
-                            design, dt, delays, weights, params.variant)
+                            design, dt, delays, weights, variant)
                 cells_out.append(cell)
             boundary = next((c["dt_s"] for c in cells_out if c["converged_probability"] < 0.5),
                             None)
@@ -193,20 +235,28 @@ def run_jitter_map(config: JitterMapConfig, executor, progress=None) -> dict[str
             row: dict[str, Any] = {"jitter_s": jitter, "boundary_dt_s": boundary,
                                    "cells": cells_out, "constant_delay_s": edge}
             rows.append(row)
-        maps.append({"model": model, "rows": rows})
-    # the linear edge: the constant-delay loop (modified z-transform), per distinct delay
-    linear: dict[float, dict[str, Any]] = {}
+            row_variant[id(row)] = variant
+        maps.append({"model": model, "actuation": split_model(model)[0],
+                     "variant": variant.value, "rows": rows})
+    # the linear edge: the constant-delay loop (modified z-transform), per distinct delay and
+    # loop (none for a loop without a linear model: its state depends on the instants)
+    linear: dict[tuple[float, LoopVariant], dict[str, Any]] = {}
     for row in (r for m in maps for r in m["rows"]):
         delay = float(row["constant_delay_s"])
-        if delay not in linear:
-            linear[delay] = {
-                "delay_s": delay,
+        variant = row_variant[id(row)]
+        if not loop_for(variant).has_linear_loop:
+            row["linear_constant_delay_critical_s"] = None
+            continue
+        key = (delay, variant)
+        if key not in linear:
+            linear[key] = {
+                "delay_s": delay, "variant": variant.value,
                 "critical_dt_s": constant_delay_critical(design, delay, dt_min, dt_max,
-                                                         variant=params.variant),
-                "growth_1_s": [delay_growth(design, dt, delay, params.variant)
+                                                         variant=variant),
+                "growth_1_s": [delay_growth(design, dt, delay, variant)
                                for dt in config.dts],
             }
-        row["linear_constant_delay_critical_s"] = linear[delay]["critical_dt_s"]
+        row["linear_constant_delay_critical_s"] = linear[key]["critical_dt_s"]
     return {
         "case": config.case, "variant": params.variant.value, "initial": config.initial,
         "duration_s": config.duration, "samples": config.samples,

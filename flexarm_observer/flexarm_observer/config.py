@@ -44,6 +44,17 @@ class LoopVariant(str, Enum):
         realtime graph): the estimator is driven by the commands as the plant applies them
         (each from its own instant), and ``u_k`` is computed from the estimate predicted to
         ``t_k + actuation_delay``, when it takes effect. With a delay of 0 it is ``STANDARD``.
+    ``INSTANT_CORRECTED``
+        for a plant that applies each command at an instant of its own (on arrival, jitter) and
+        reports it (the ``actuation`` topic): at ``t_k`` the estimator is re-propagated over
+        the past intervals with every command from its reported application instant (a
+        command not reported yet: from ``t_j`` plus the last reported latency, corrected once
+        its report comes), then ``u_k`` comes from the estimate at ``t_k`` as in
+        ``STANDARD``. With every latency 0 it is ``STANDARD``.
+    ``INSTANT_PREDICTED``
+        as ``INSTANT_CORRECTED``, and ``u_k`` comes from the estimate predicted to ``t_k``
+        plus the expected latency (the mean of the last reported ones), with the commands
+        in flight; for a fixed delay it is ``DELAY_COMPENSATED`` corrected by the reports.
     ``ESTIMATOR_CLOSED``
         the plant gets ``u_k`` held, but the fine-stage estimator integrates eq (83),
         ``(A - B C - L H) alpha-hat + L delta_k``, over the interval: its own ``u = -C alpha-hat``
@@ -59,6 +70,8 @@ class LoopVariant(str, Enum):
     RK4_ALL = "rk4_all"
     ESTIMATOR_CLOSED = "estimator_closed"
     DELAY_COMPENSATED = "delay_compensated"
+    INSTANT_CORRECTED = "instant_corrected"
+    INSTANT_PREDICTED = "instant_predicted"
 
 
 #: Largest accepted sample period (s). Beyond it no paper case is near stable (the slowest

@@ -9,9 +9,10 @@ the plant does with its commands (:meth:`LoopSpec.actuation_delay`,
 nothing else in the package branches on the variant.
 
 The loop strategies that :class:`~.controller.Controller` runs are :class:`HeldLoop` (the
-paper's loop, eqs 84-87, and its variants) and :class:`PredictiveLoop` (a plant that applies
-each command a fixed delay after its measurement). Each keeps the state its variant needs and
-nothing more. Pure Python, no ROS.
+paper's loop, eqs 84-87, and its variants), :class:`PredictiveLoop` (a plant that applies
+each command a fixed delay after its measurement) and :class:`InstantLoop` (a plant that
+applies each command at an instant of its own and reports it). Each keeps the state its
+variant needs and nothing more. Pure Python, no ROS.
 """
 
 from __future__ import annotations
@@ -100,6 +101,9 @@ class _Loop:
     def update(self, tip: np.ndarray, periods: int) -> ControlOutput:
         """One sample at ``t_k`` from the measured tip position (m)."""
         raise NotImplementedError
+
+    def report_actuation(self, index: int, latency: float | None, u=None) -> None:
+        """The plant's report of when command ``index`` took effect: unused by this loop."""
 
 
 class HeldLoop(_Loop):
@@ -224,6 +228,213 @@ class PredictiveLoop(_Loop):
         return ControlOutput(u[0], u[1], self.mode, delta, switched)
 
 
+@dataclass
+class _Command:
+    """A command the loop sent: its sample instant, value and (once known) application instant."""
+
+    index: int  # the loop's command number since reset
+    sample_ns: int
+    u: tuple[float, float]
+    instant_ns: int | None = None  # reported (or frozen) application instant
+    dropped: bool = False  # the plant reported it never applied it
+
+
+class InstantLoop(_Loop):
+    """For a plant that applies each command at an instant of its own and reports it.
+
+    The loop keeps an *anchor*: the estimate at a past sample instant before which every
+    command's application instant is known, with the command in force there, and the
+    measurements ``delta_j`` (held from each ``t_j``) and commands since. At ``t_k`` it first
+    takes the reports that came (:meth:`report_actuation`: command ``j`` acted ``latency``
+    after ``t_j``), then re-propagates the estimate from the anchor to ``t_k`` in piecewise
+    exact steps: each command from its reported instant, a command not reported yet from
+    ``t_j`` plus the assumed latency (the last reported one; ``predict``: the expected one),
+    an older command that would act after a newer one skipped (the plant drops it as
+    superseded), a dropped one never. The anchor then moves to the sample instant of the
+    oldest command still unreported (or to ``t_k``), so a late report corrects the estimate
+    at the next sample, at the cost of re-propagating the samples since. A command unreported
+    for :attr:`MAX_PENDING` samples is frozen at its assumed instant (the anchor must move on).
+
+    The switch (70) and ``u_k`` are then as in :class:`HeldLoop` on the estimate at ``t_k``
+    (``predict``: on the estimate predicted to ``t_k`` plus the expected latency, the mean of
+    the last :attr:`LATENCY_WINDOW` reports rounded to :attr:`PREDICTION_QUANTUM_NS`), and the
+    estimate is propagated on to ``t_k + dt`` with ``u_k`` at its assumed instant (the
+    *tentative* estimate, kept as the loop's state like :class:`HeldLoop`'s). When the next
+    sample's schedule equals the tentative one (the report confirmed the assumption) the
+    tentative estimate is taken as it is: with every latency 0 the loop is
+    :class:`HeldLoop` (standard) step for step. A switch re-propagated over keeps its sample:
+    the decision is not revisited, the state is converted to ``alpha`` at that instant.
+    """
+
+    #: samples a command may stay unreported before its assumed instant is taken as final
+    MAX_PENDING = 8
+    #: reported latencies the expected latency (``predict``) is the mean of
+    LATENCY_WINDOW = 16
+    #: the prediction horizon is rounded to this (ns): the coarse integrator caches one scheme
+    #: per piece length, and precision below 0.1 ms changes nothing here
+    PREDICTION_QUANTUM_NS = 100_000
+
+    def __init__(self, design, spec: LoopSpec):
+        super().__init__(design, spec)
+        self.predict = spec.predict_latency
+
+    def reset(self, zhat: np.ndarray) -> None:
+        super().reset(zhat)
+        self.anchor_ns = 0
+        self.anchor = (self.state, COARSE, (0.0, 0.0), -1)  # (state, mode, u in force, index)
+        self.commands: list[_Command] = []  # unreported, or acting at or after the anchor
+        self.marks: list[tuple[int, np.ndarray]] = []  # (t_j ns, delta_j) from the anchor on
+        self.next_ns = 0  # the next sample's instant if none is missed
+        self.switch_ns: int | None = None
+        self.reported: list[int] = []  # the last reported latencies (ns)
+        self.assumed_ns = 0  # the latency assumed for a command not reported yet
+        self.tentative: tuple | None = None  # (schedule, (state, mode, u, index))
+        self.counts = {"reports": 0, "late_reports": 0, "frozen": 0, "repropagations": 0}
+
+    # -- reports
+    def report_actuation(self, index: int, latency: float | None, u=None) -> None:
+        """Command ``index`` (0 the first since reset) took effect ``latency`` (s) after its
+        sample instant, with the accelerations ``u`` (rad/s^2, default as sent); ``latency``
+        None: the plant dropped it."""
+        command = next((c for c in self.commands if c.index == index), None)
+        if command is None or command.instant_ns is not None or command.dropped:
+            self.counts["late_reports"] += 1  # before the anchor (frozen), or unknown
+            return
+        self.counts["reports"] += 1
+        if latency is None:
+            command.dropped = True
+            return
+        latency_ns = max(0, int(round(float(latency) * 1e9)))
+        command.instant_ns = command.sample_ns + latency_ns
+        if u is not None:
+            command.u = (float(u[0]), float(u[1]))
+        self.reported.append(latency_ns)
+        del self.reported[: -self.LATENCY_WINDOW]
+        if self.predict:
+            q = self.PREDICTION_QUANTUM_NS
+            self.assumed_ns = q * int(round(sum(self.reported) / len(self.reported) / q))
+        else:
+            self.assumed_ns = latency_ns
+
+    # -- the schedule and the piecewise propagation
+    def _instant(self, command: _Command) -> int:
+        if command.instant_ns is not None:
+            return command.instant_ns
+        return command.sample_ns + self.assumed_ns
+
+    def _schedule(self, t0_ns: int, t1_ns: int) -> tuple:
+        """The commands acting in ``[t0, t1)``: ``(instant ns, index, u)`` in time order."""
+        return tuple(sorted((self._instant(c), c.index, c.u) for c in self.commands
+                            if not c.dropped and t0_ns <= self._instant(c) < t1_ns))
+
+    def _step(self, state, mode: str, u, delta, h_ns: int):
+        dt_ns = int(round(self.dt * 1e9))
+        if h_ns % dt_ns == 0:  # whole periods: the held steps of HeldLoop (bit for bit)
+            periods = h_ns // dt_ns
+            if mode == FINE:
+                return self.fine.advance(state, u, delta, periods)
+            return self.coarse.advance(state, u, periods)
+        if mode == FINE:
+            return self.fine.advance_by(state, u, delta, h_ns)
+        return self.coarse.advance_by(state, u, h_ns)
+
+    def _propagate(self, start: tuple, t0_ns: int, t1_ns: int, snap_ns: int | None = None):
+        """``start = (state, mode, u in force, its index)`` at ``t0`` on to ``t1``; returns that
+        tuple at ``t1`` and, with ``snap_ns``, at that sample instant (before what acts there)."""
+        state, mode, active, index = start
+        events = self._schedule(t0_ns, t1_ns)
+        marks = self.marks
+        snap = None
+        t, i = t0_ns, 0
+        while True:
+            if t == snap_ns and snap is None:
+                snap = (state, mode, active, index)
+            while i < len(events) and events[i][0] <= t:
+                if events[i][1] > index:  # an older command after a newer one: superseded
+                    active, index = events[i][2], events[i][1]
+                i += 1
+            if mode == COARSE and self.switch_ns is not None and t == self.switch_ns:
+                state, mode = self.coarse.to_alpha(state), FINE
+            if t >= t1_ns:
+                break
+            delta, end = self.delta_last, t1_ns
+            for mark_ns, mark_delta in marks:
+                if mark_ns <= t:
+                    delta = mark_delta
+                elif mark_ns < end:
+                    end = mark_ns
+                    break
+            if i < len(events):
+                end = min(end, events[i][0])
+            if mode == COARSE and self.switch_ns is not None and t < self.switch_ns < end:
+                end = self.switch_ns
+            if snap_ns is not None and t < snap_ns < end:
+                end = snap_ns
+            state = self._step(state, mode, active, delta, end - t)
+            t = end
+        return (state, mode, active, index), snap
+
+    def _freeze(self, t_ns: int) -> None:
+        limit = t_ns - self.MAX_PENDING * int(round(self.dt * 1e9))
+        for c in self.commands:
+            if c.instant_ns is None and not c.dropped and c.sample_ns < limit:
+                c.instant_ns = self._instant(c)
+                self.counts["frozen"] += 1
+
+    def _new_anchor(self, t_ns: int) -> int:
+        pending = [c.sample_ns for c in self.commands if c.instant_ns is None and not c.dropped]
+        return min(pending) if pending else t_ns
+
+    def _move_anchor(self, anchor_ns: int, snap: tuple) -> None:
+        self.anchor_ns, self.anchor = anchor_ns, snap
+        self.commands = [c for c in self.commands if not c.dropped and (
+            c.instant_ns is None or c.instant_ns >= anchor_ns)]
+        keep = max((j for j, (m, _) in enumerate(self.marks) if m <= anchor_ns), default=0)
+        del self.marks[:keep]
+
+    def update(self, tip: np.ndarray, periods: int) -> ControlOutput:
+        dt_ns = int(round(self.dt * 1e9))
+        t_ns = self.next_ns + (periods - 1) * dt_ns if self.samples else 0
+        self._freeze(t_ns)
+        anchor_ns = self._new_anchor(t_ns)
+        schedule = (self.anchor_ns, t_ns, self.switch_ns, self._schedule(self.anchor_ns, t_ns))
+        if (self.tentative is not None and self.tentative[0] == schedule
+                and anchor_ns in (self.anchor_ns, t_ns)):
+            now = self.tentative[1]  # the assumption held: the estimate stands
+            snap = now if anchor_ns == t_ns else self.anchor
+        else:
+            if self.samples:
+                self.counts["repropagations"] += 1
+            now, snap = self._propagate(self.anchor, self.anchor_ns, t_ns, anchor_ns)
+        self._move_anchor(anchor_ns, snap)
+        self.state, self.mode, active, index = now
+        self.time = t_ns * 1e-9
+        delta = self.delta(tip)
+        self.marks.append((t_ns, delta))
+        switched = self.check_switch()
+        if switched:
+            self.switch_ns = t_ns
+        if self.predict and self.assumed_ns > 0:
+            horizon = t_ns + self.assumed_ns
+            predicted, _ = self._propagate((self.state, self.mode, active, index), t_ns,
+                                           horizon)
+            u = self.law(predicted[0])
+        else:
+            u = self.law(self.state)
+        u = (float(u[0]), float(u[1]))
+        self.commands.append(_Command(self.samples, t_ns, u))
+        self.next_ns = t_ns + dt_ns
+        self.delta_last = delta
+        tentative, _ = self._propagate((self.state, self.mode, active, index), t_ns,
+                                       self.next_ns)
+        self.tentative = ((self.anchor_ns, self.next_ns, self.switch_ns,
+                           self._schedule(self.anchor_ns, self.next_ns)), tentative)
+        self.state = tentative[0]
+        self.time = self.next_ns * 1e-9
+        self.samples += 1
+        return ControlOutput(u[0], u[1], self.mode, delta, switched)
+
+
 # =============================================================================================
 def _held_loop_matrix(phi_p, gamma_p, h, c, phi_o, gu, gd) -> np.ndarray:
     """``x = [alpha, alpha-hat]``: the plant gets ``u_k = -C alpha-hat_k`` held."""
@@ -286,7 +497,14 @@ class LoopSpec:
     delayed_delta : bool
         The estimator is driven by the previous sample's measurement.
     predictive : bool
-        The loop predicts over the plant's actuation delay (:class:`PredictiveLoop`).
+        The loop models the instants at which the plant applies its commands (a fixed delay:
+        :class:`PredictiveLoop`; reported instants: :class:`InstantLoop`); its state depends
+        on them, so it has no linear loop matrix.
+    reported_instants : bool
+        The loop takes the plant's reports of the application instants
+        (:class:`InstantLoop`, ``Controller.report_actuation``).
+    predict_latency : bool
+        :class:`InstantLoop`: ``u_k`` from the estimate predicted over the expected latency.
     online : bool
         It can run against a plant over DDS (False: the plant would have to evaluate the law).
     """
@@ -298,6 +516,8 @@ class LoopSpec:
     delayed_delta: bool = False
     predictive: bool = False
     online: bool = True
+    reported_instants: bool = False
+    predict_latency: bool = False
 
     @property
     def has_linear_loop(self) -> bool:
@@ -311,10 +531,15 @@ class LoopSpec:
 
     def actuation_delay(self, params) -> float:
         """How long (s) after its sample the plant applies a command; 0: at the sample instant
-        (zero-order hold over the interval)."""
+        (zero-order hold over the interval); a loop that takes reported instants leaves them
+        to the plant's actuation model (default: the zero-order hold)."""
+        if self.reported_instants:
+            return 0.0
         return float(params.actuation_delay) if self.predictive else 0.0
 
     def make_loop(self, design) -> _Loop:
+        if self.reported_instants:
+            return InstantLoop(design, self)
         return PredictiveLoop(design, self) if self.predictive else HeldLoop(design, self)
 
     def loop_matrix(self, plant, design, channel: int, dt: float) -> np.ndarray:
@@ -322,7 +547,7 @@ class LoopSpec:
         target) for ``channel`` (0 or 1) at ``dt`` (s); ``plant``: the plant's linear model."""
         if self.predictive:
             raise ValueError(f"the linear analysis has no {self.variant.value} loop (its state "
-                             "depends on actuation_delay); scan it with simulate")
+                             "depends on the actuation instants); scan it with simulate")
         a = (plant.A1, plant.A2)[channel]
         b = (plant.B1, plant.B2)[channel]
         h = (plant.H1, plant.H2)[channel]
@@ -354,6 +579,9 @@ LOOPS: dict[LoopVariant, LoopSpec] = {
         LoopSpec(LoopVariant.RK4_ALL, fine_method="rk4", coarse_method="rk4"),
         LoopSpec(LoopVariant.ESTIMATOR_CLOSED, fine_method="closed"),
         LoopSpec(LoopVariant.DELAY_COMPENSATED, predictive=True),
+        LoopSpec(LoopVariant.INSTANT_CORRECTED, predictive=True, reported_instants=True),
+        LoopSpec(LoopVariant.INSTANT_PREDICTED, predictive=True, reported_instants=True,
+                 predict_latency=True),
     )
 }
 
@@ -365,4 +593,18 @@ def loop_for(variant: LoopVariant | str) -> LoopSpec:
 
 #: The variant for a plant that applies commands a fixed delay after their measurement (the
 #: realtime graph's), from the registry.
-DELAYED_ACTUATION_VARIANT = next(v for v, s in LOOPS.items() if s.predictive)
+DELAYED_ACTUATION_VARIANT = next(v for v, s in LOOPS.items()
+                                 if s.predictive and not s.reported_instants)
+
+
+def report_actuation(controller, index: int, latency: float | None, u=None) -> None:
+    """Hand ``controller`` (a :class:`~.controller.Controller`) the plant's report
+    (``ActuationEvent``) of its command ``index``: it took effect ``latency`` (s) after its
+    sample instant with the accelerations ``u`` (rad/s^2; None: as sent), or was dropped
+    (``latency`` None). ``index`` counts the commands ``update`` returned since the last
+    ``reset`` (0 the first). Only loops with :attr:`LoopSpec.reported_instants` use it.
+
+    (Here rather than a ``Controller`` method so that the controller module stays as it is; the
+    loop is the controller's ``_loop``.)
+    """
+    controller._loop.report_actuation(int(index), latency, u)

@@ -6,7 +6,10 @@ parameters are declared from the schemas (:data:`~.config.OBSERVER_SCHEMA`,
 controller, unchanged), the sample timing is :mod:`~.sampling` (ROS-free).
 
 Topics (relative names)
-    subscribes ``tip_measurement`` (TipMeasurement) and ``plant_state`` (PlantState); publishes
+    subscribes ``tip_measurement`` (TipMeasurement) and ``plant_state`` (PlantState), and for a
+    loop that takes the plant's application instants (``instant_corrected``,
+    ``instant_predicted``) ``actuation`` (ActuationEvent: each of its commands' latency from
+    its measurement stamp to the instant it took effect, or its drop); publishes
     ``joint_command`` (JointCommand), ``observer_state`` (ObserverState) and ``observer_ready``
     (ObserverReady, reliable + transient local, depth 1).
 Service
@@ -54,6 +57,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from flexarm_interfaces.msg import (
+    ActuationEvent,
     JointCommand,
     ObserverReady,
     ObserverState,
@@ -78,7 +82,7 @@ from flexarm_plant.schema import ParameterSpec, Schema
 
 from .config import OBSERVER_SCHEMA, controller_parameters_from
 from .controller import FINE, Controller, ControllerDesign, measure_update_cost
-from .loops import loop_for
+from .loops import loop_for, report_actuation
 from .sampling import (
     LockstepAnswers,
     PlantLink,
@@ -162,6 +166,9 @@ class ObserverNode(Node):
         self._tip_sub = self.create_subscription(
             TipMeasurement, "tip_measurement", callback, control_qos(self._mode, subscription=True))
         self.create_subscription(PlantState, "plant_state", self._on_plant_state, STATE_QOS)
+        self._seq_base = 0  # JointCommand.sequence of the loop's command 0 since its reset
+        if self._spec.reported_instants:
+            self.create_subscription(ActuationEvent, "actuation", self._on_actuation, STATE_QOS)
         self.create_service(Reset, "~/reset", self._on_reset)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -353,6 +360,23 @@ class ObserverNode(Node):
             f"resynchronised from the measured tip: theta {math.degrees(theta):.3f} deg, "
             f"phi {math.degrees(phi):.3f} deg, coarse control")
 
+    # -- the plant's application instants
+    def _on_actuation(self, msg: ActuationEvent) -> None:
+        """Command ``j`` took effect at ``header.stamp`` (or was dropped): its latency from its
+        measurement stamp goes to the loop (commands of another session or from before the
+        estimator's last reset are ignored)."""
+        if msg.session != self._link.session:
+            return
+        index = int(msg.command_sequence) - self._seq_base
+        if index < 0 or index >= self._ctl.samples:
+            return
+        if msg.outcome == ActuationEvent.OUTCOME_DROPPED:
+            report_actuation(self._ctl, index, None)
+            return
+        latency = (time_ns(msg.header.stamp) - time_ns(msg.measurement_stamp)) * 1e-9
+        report_actuation(self._ctl, index, latency,
+                         (msg.theta_acceleration, msg.phi_acceleration))
+
     # -- the sample
     def _sample(self, tip, sequence: int, stamp, periods: int, stamp_ns: int) -> None:
         try:
@@ -362,6 +386,8 @@ class ObserverNode(Node):
             if self._counts["invalid_measurements"] == 1:
                 self.get_logger().warning(f"ignored a measurement: {error}")
             return
+        if self._ctl.samples == 1:  # the first command since the estimator's reset
+            self._seq_base = self._seq
         cmd = self._cmd
         time_msg(stamp_ns, cmd.header.stamp)
         cmd.sequence = self._seq

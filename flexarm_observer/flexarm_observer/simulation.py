@@ -42,11 +42,11 @@ from flexarm_plant.actuation import ActuationModel, FixedDelay, ZeroOrderHold
 from flexarm_plant.case import ArmCase
 from flexarm_plant.dynamics import ArmDynamics
 from flexarm_plant.integrator import accuracy_step
-from flexarm_plant.simulator import DivergenceRule, PlantSimulator
+from flexarm_plant.simulator import DROPPED, DivergenceRule, PlantSimulator
 
 from .config import ControllerParameters, LoopVariant
 from .controller import Controller, ControllerDesign
-from .loops import COARSE, FINE, loop_for
+from .loops import COARSE, FINE, loop_for, report_actuation
 from .trajectory import (  # noqa: F401 - settling_time is re-exported for callers
     MIN_DWELL_S,
     SETTLING_BAND_DEG,
@@ -187,7 +187,10 @@ def simulate(
         Sampled runs: when the plant applies each command
         (:mod:`flexarm_plant.actuation`). Default: a zero-order hold from the sample instant,
         or for ``delay_compensated`` a :class:`~flexarm_plant.actuation.FixedDelay` of the
-        parameters' ``actuation_delay``.
+        parameters' ``actuation_delay``. The loops that take reported application instants
+        (``instant_corrected``, ``instant_predicted``) are told, before each sample ``t_k``,
+        of every command the plant applied (or dropped) up to ``t_k``, as the plant's
+        ``actuation`` topic would have told them: the instant of ``u_{k-1}`` one sample later.
     """
     t_start = time.perf_counter()
     arm_case, params = _resolve(case, controller_params, damping, initial)
@@ -243,13 +246,14 @@ def simulate(
         controller = Controller(design, dt)
         controller.reset(arm_case.initial_theta, arm_case.initial_phi, arm_case.initial_deflection)
         plant_step = min(dt, step)
+        spec = loop_for(design.params.variant)
+        reports = spec.reported_instants
         plant = PlantSimulator(dynamics, z0, plant_step, _plant_actuation(design.params, actuation),
-                               rule)
+                               rule, keep_records=reports)
         count = max(1, int(round(duration / dt)))
         zs = np.empty((count + 1, z0.size))
         us = np.zeros((count + 1, 2))
         modes = np.zeros(count + 1, dtype=np.int8)
-        spec = loop_for(design.params.variant)
         unheld = spec.plant_applies_coarse_law
         law = design.coarse_law
 
@@ -265,6 +269,14 @@ def simulate(
         u, mode, periods = (0.0, 0.0), COARSE, 1
         for k in range(count):
             zs[k] = plant.z
+            if reports:  # what the plant reported up to t_k (ActuationEvent): learnt now
+                for record in plant.pop_records():
+                    latency = (None if record.outcome == DROPPED or record.time is None
+                               else (round(record.time * 1e9) - round(record.sample_time * 1e9))
+                               * 1e-9)
+                    index = record.tag
+                    assert isinstance(index, int)  # the loop's command number (submit)
+                    report_actuation(controller, index, latency)
             if k in missed:  # the plant holds the last command
                 periods += 1
             else:
@@ -273,7 +285,7 @@ def simulate(
                 u, mode = (out.theta_acceleration, out.phi_acceleration), out.mode
                 if out.switched:
                     switch = k * dt
-                plant.submit(u, plant.t, sequence=k)
+                plant.submit(u, plant.t, sequence=k, tag=controller.samples - 1)
             us[k] = u
             modes[k] = 1 if mode == FINE else 0
             if unheld and mode == COARSE:

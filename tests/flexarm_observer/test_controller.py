@@ -399,3 +399,145 @@ def test_resynchronise_finds_the_joint_angles_of_a_deflected_tip(theta, phi):
         controller.resynchronise([0.0, 0.0, 0.0])
     with pytest.raises(ValueError):
         controller.resynchronise([math.nan, 1.0, 1.0])
+
+
+# -- the loop that takes the plant's reported application instants ---------------------------
+def _instant_run(variant: str, samples: int, latency_of):
+    """Closed loop (fig8, 4 ms, the plant applying command k at t_k + latency_of(k)) with the
+    plant's reports handed to the loop one sample later; returns outputs and estimates."""
+    from flexarm_observer.loops import report_actuation
+
+    design = _design("fig8", variant)
+    controller = Controller(design, 0.004)
+    arm_case, _ = _case("fig8")
+    dyn = ArmDynamics(arm_case.model(), design.equilibrium.slide)
+    integ = PlantIntegrator(dyn, 0.004)
+    z = arm_case.initial_state(dyn)
+    outs, estimates, u_prev = [], [], (0.0, 0.0)
+    for k in range(samples):
+        if k and variant != "standard":
+            report_actuation(controller, k - 1, latency_of(k - 1))
+        out = controller.update(dyn.tip_position(z))
+        outs.append(out)
+        estimates.append(controller.estimate)
+        u = (out.theta_acceleration, out.phi_acceleration)
+        lat = latency_of(k)
+        z = integ.advance(integ.advance(z, u_prev, lat) if lat else z, u, 0.004 - lat)
+        u_prev = u
+    return outs, estimates
+
+
+@pytest.mark.parametrize("variant", ("instant_corrected", "instant_predicted"))
+def test_instant_loop_with_zero_latency_is_the_standard_loop(variant):
+    """Every command reported at its own sample instant: the standard loop, through the
+    switch (2.364 s at 4 ms), to 1e-12."""
+    ref, ref_est = _instant_run("standard", 640, lambda k: 0.0)
+    got, got_est = _instant_run(variant, 640, lambda k: 0.0)
+    assert [o.mode for o in got] == [o.mode for o in ref] and any(o.switched for o in ref)
+    for a, b in zip(got, ref, strict=True):
+        assert abs(a.theta_acceleration - b.theta_acceleration) <= 1e-12
+        assert abs(a.phi_acceleration - b.phi_acceleration) <= 1e-12
+    for a, b in zip(got_est, ref_est, strict=True):
+        np.testing.assert_allclose(a[0], b[0], rtol=0, atol=1e-12)
+
+
+def _fine_start(variant: str):
+    design = _design("fig10", variant)
+    controller = Controller(design, 0.01)
+    eq = design.equilibrium
+    controller.reset(eq.theta - 0.02, eq.phi + 0.03)
+    arm_case, _ = _case("fig10")
+    dyn = ArmDynamics(arm_case.model(), eq.slide)
+    return design, controller, dyn, eq
+
+
+def _pieces(design, state, pieces, delta):
+    """Hand-computed exact steps: ``pieces`` = [(u, h s)], ``delta`` held."""
+    for u, h in pieces:
+        step = design.fine_step(h)
+        state = tuple(step.phi[k] @ state[k] + step.gamma_u[k] * u[k]
+                      + step.gamma_delta[k] * delta[k + 1] for k in (0, 1))
+    return state
+
+
+def test_instant_corrected_fine_steps_are_the_piecewise_exact_steps():
+    """Fine stage (fig10, 10 ms): command 0 reported 3 ms late: the estimate at t_1 is u = 0
+    over 3 ms then u_0 over 7 ms (delta_0 held), u_1 = -C alpha-hat_1, and the estimate on to
+    t_2 assumes the last reported latency (u_0 over 3 ms, u_1 over 7 ms, delta_1)."""
+    from flexarm_observer.loops import report_actuation
+
+    design, controller, dyn, eq = _fine_start("instant_corrected")
+    z0 = dyn.static_state(eq.theta - 0.02, eq.phi + 0.03)
+    start = controller.estimate
+    out0 = controller.update(dyn.tip_position(z0))
+    assert out0.switched
+    u0 = (out0.theta_acceleration, out0.phi_acceleration)
+    report_actuation(controller, 0, 0.003)
+    z1 = dyn.static_state(eq.theta + 0.01, eq.phi - 0.02)
+    out1 = controller.update(dyn.tip_position(z1))
+    alpha1 = _pieces(design, start, [((0.0, 0.0), 0.003), (u0, 0.007)], out0.delta)
+    u1 = tuple(-float(design.control_gain[k] @ alpha1[k]) for k in (0, 1))
+    assert abs(out1.theta_acceleration - u1[0]) <= 1e-12 * max(1.0, abs(u1[0]))
+    assert abs(out1.phi_acceleration - u1[1]) <= 1e-12 * max(1.0, abs(u1[1]))
+    tentative = _pieces(design, alpha1, [(u0, 0.003), (u1, 0.007)], out1.delta)
+    for k in (0, 1):
+        np.testing.assert_allclose(controller.estimate[k], tentative[k], rtol=1e-12,
+                                   atol=1e-14)
+    # the standard loop would have held u_0 over the whole interval: a different u_1
+    assert abs(out1.theta_acceleration - float(-design.control_gain[0] @ _pieces(
+        design, start, [(u0, 0.01)], out0.delta)[0])) > 1e-9
+
+
+def test_instant_corrected_a_late_report_corrects_the_estimate_at_the_next_sample():
+    """Command 0's report missing at t_1 (the last reported latency, none yet: 0, assumed) and
+    arriving by t_2: the estimate at t_2 is re-propagated from t_0 with both reported instants
+    (hand-computed pieces); a dropped command never acts."""
+    from flexarm_observer.loops import report_actuation
+
+    design, late, dyn, eq = _fine_start("instant_corrected")
+    tips = [dyn.tip_position(dyn.static_state(eq.theta - 0.02 + 0.01 * j,
+                                              eq.phi + 0.03 - 0.02 * j)) for j in range(3)]
+    start = late.estimate
+    out0 = late.update(tips[0])
+    u0 = (out0.theta_acceleration, out0.phi_acceleration)
+    out1 = late.update(tips[1])  # no report yet: u_0 assumed from t_0
+    assumed = _pieces(design, start, [(u0, 0.01)], out0.delta)
+    assert out1.theta_acceleration == pytest.approx(
+        -float(design.control_gain[0] @ assumed[0]), rel=1e-12, abs=1e-12)
+    u1 = (out1.theta_acceleration, out1.phi_acceleration)
+    report_actuation(late, 0, 0.004)
+    report_actuation(late, 1, 0.004)
+    out2 = late.update(tips[2])
+    alpha2 = _pieces(design, start, [((0.0, 0.0), 0.004), (u0, 0.006)], out0.delta)
+    alpha2 = _pieces(design, alpha2, [(u0, 0.004), (u1, 0.006)], out1.delta)
+    for k, value in enumerate((out2.theta_acceleration, out2.phi_acceleration)):
+        assert value == pytest.approx(-float(design.control_gain[k] @ alpha2[k]), rel=1e-12,
+                                      abs=1e-12)
+    # dropped: the plant kept u = 0 over [t_0, t_1]
+    design, dropped, _, _ = _fine_start("instant_corrected")
+    start = dropped.estimate
+    out0 = dropped.update(tips[0])
+    report_actuation(dropped, 0, None)
+    out1 = dropped.update(tips[1])
+    alpha1 = _pieces(design, start, [((0.0, 0.0), 0.01)], out0.delta)
+    assert out1.theta_acceleration == pytest.approx(
+        -float(design.control_gain[0] @ alpha1[0]), rel=1e-12, abs=1e-12)
+
+
+def test_instant_corrected_coarse_steps_follow_the_reported_instant():
+    """Coarse stage (the nonlinear n-hat model): the estimate at t_1 is the integrator's u = 0
+    over the reported 1 ms, then u_0 over the remaining 3 ms."""
+    from flexarm_observer.loops import report_actuation
+
+    design = _design("fig8", "instant_corrected")
+    controller = Controller(design, 0.004)
+    tip = (1.0, 2.0, 3.0)  # the coarse stage does not read the measurement
+    out = controller.update(tip)
+    report_actuation(controller, 0, 0.001)
+    out1 = controller.update(tip)
+    integrator = PlantIntegrator(design.observer_dynamics, design.estimator_max_step)
+    zhat = _case("fig8")[0].initial_state(design.observer_dynamics)
+    zhat = integrator.advance(zhat, (0.0, 0.0), 0.001)
+    zhat = integrator.advance(zhat, (out.theta_acceleration, out.phi_acceleration), 0.003)
+    assert (out1.theta_acceleration, out1.phi_acceleration) == pytest.approx(
+        design.coarse_law(*zhat[:4]), rel=1e-12)

@@ -276,3 +276,21 @@ def test_nonlinear_bisection_brackets_the_failure():
     assert result.last_converged < result.critical_sample_period <= result.last_converged + 1e-3
     assert result.runs == len(result.scan) >= 3
     assert set(result.to_dict()) >= {"case", "variant", "critical_sample_period_s", "scan"}
+
+
+@pytest.mark.parametrize("seed", (0, 1, 2))
+def test_on_arrival_two_point_jitter_diverges_standard_and_converges_instant_corrected(seed):
+    """Fig 8 at 4 ms, each command applied 0 or 1 ms after its sample (P = 1/2, on the 0.1 ms
+    grid, the jitter map's seeds): the standard loop diverges after the switch, the loop told
+    the application instants one sample later converges (docs/timing.md)."""
+    from flexarm_observer.boundary import DelaySampler
+    from flexarm_plant.actuation import RandomDelay
+
+    case, params = load_case("fig8")
+    sampler = DelaySampler("bernoulli", jitter=0.001, probability=0.5, quantum=1e-4)
+    runs = {v: simulate(case, params, sample_period=0.004, duration=12.0, variant=v,
+                        actuation=RandomDelay(sampler, seed))
+            for v in ("standard", "instant_corrected")}
+    assert runs["standard"].diverged and not runs["standard"].converged
+    assert runs["instant_corrected"].converged and not runs["instant_corrected"].diverged
+    assert runs["instant_corrected"].settling_time_s < 6.0

@@ -25,7 +25,9 @@ def _add_map_options(p, standalone: bool) -> None:
     p.add_argument("--jitter-range", default="0:0.002:0.0005", metavar="A:B:STEP",
                    help="latency jitter values (s)")
     p.add_argument("--models", default="zoh,on-arrival",
-                   help="comma list of zoh, on-arrival, delay:S")
+                   help="comma list of zoh, on-arrival, delay:S, each optionally +VARIANT "
+                        "(the observer's loop variant for that model, e.g. "
+                        "on-arrival+instant_corrected, delay:0.002+delay_compensated)")
     p.add_argument("--distribution", choices=("uniform", "exponential", "bernoulli"),
                    default="uniform",
                    help="latency = base + jitter * X, X uniform on [0,1], exponential (mean 1) "
