@@ -33,6 +33,44 @@ def test_models_and_samplers():
         JitterMapConfig("fig8", [0.004], [0.0], models=["later"])
 
 
+
+def test_models_name_their_loop_variant():
+    """``MODEL+VARIANT``: the actuation model's sampler, the variant per model, and a fixed
+    delay's prediction horizon set to the model's delay."""
+    config = JitterMapConfig("fig8", [0.004], [0.0, 0.001],
+                             models=["on-arrival+instant_corrected",
+                                     "delay:0.002+delay_compensated",
+                                     "on-arrival"])
+    assert config.sampler("on-arrival+instant_corrected", 0.001) == config.sampler(
+        "on-arrival", 0.001)
+    assert config.variant_of("on-arrival+instant_corrected") == "instant_corrected"
+    assert config.variant_of("on-arrival") is None
+    params = FIG8[1]
+    assert config.controller_params_of("delay:0.002+delay_compensated",
+                                       params).actuation_delay == 0.002
+    assert config.controller_params_of("on-arrival+instant_corrected", params) == params
+    with pytest.raises(ValueError, match="unknown loop variant"):
+        JitterMapConfig("fig8", [0.004], [0.0], models=["on-arrival+later"])
+
+
+@pytest.mark.slow
+def test_instant_corrected_row_beside_the_standard_one():
+    """One map, the same seeds: on arrival with 0 or 1 ms two-point jitter the standard loop
+    diverges at 4 ms and the loop told the application instants converges; the latter has no
+    linear constant-delay edge (no linear model)."""
+    config = JitterMapConfig("fig8", [0.004], [0.001],
+                             models=["on-arrival+standard", "on-arrival+instant_corrected"],
+                             distribution="bernoulli", samples=1, duration=8.0)
+    with LocalExecutor(2) as executor:
+        record = run_jitter_map(config, executor)
+    rows = {m["model"]: m["rows"][0] for m in record["maps"]}
+    assert [m["variant"] for m in record["maps"]] == ["standard", "instant_corrected"]
+    assert rows["on-arrival+standard"]["cells"][0]["converged_probability"] == 0.0
+    assert rows["on-arrival+instant_corrected"]["cells"][0]["converged_probability"] == 1.0
+    assert rows["on-arrival+instant_corrected"]["linear_constant_delay_critical_s"] is None
+    json.dumps(record)
+
+
 @pytest.mark.slow
 def test_two_point_jitter_at_4_ms(tmp_path):
     """Fig 8 at 4 ms: a delay of 0 or 1 ms at random diverges on arrival; the same latency
