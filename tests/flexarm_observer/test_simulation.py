@@ -240,10 +240,16 @@ def test_linear_sampled_loop_tends_to_the_continuous_loop():
     assert cont == pytest.approx(-0.1001, abs=5e-4)  # docs/model.md §11, Fig 10, beta = 0.002
     rho = spectral_radius(plant, design, 1e-4)[0]
     assert growth_rate(rho, 1e-4) == pytest.approx(cont, abs=1e-3)
+    from flexarm_observer.loops import loop_for
+
     sizes = {v: loop_matrix(plant, design, 0, 0.01, v).shape[0] for v in LoopVariant
-             if v != LoopVariant.DELAY_COMPENSATED}
-    with pytest.raises(ValueError, match="no delay_compensated loop"):
-        loop_matrix(plant, design, 0, 0.01, LoopVariant.DELAY_COMPENSATED)
+             if loop_for(v).has_linear_loop}
+    assert set(LoopVariant) - set(sizes) == {LoopVariant.DELAY_COMPENSATED,
+                                             LoopVariant.INSTANT_CORRECTED,
+                                             LoopVariant.INSTANT_PREDICTED}
+    for variant in set(LoopVariant) - set(sizes):
+        with pytest.raises(ValueError, match=f"no {variant.value} loop"):
+            loop_matrix(plant, design, 0, 0.01, variant)
     base = plant.size + design.linear.size
     assert sizes[LoopVariant.STANDARD] == base and sizes[LoopVariant.DELAY_U] == base + 1
     assert sizes[LoopVariant.DELAY_U_DELTA] == base + 2
