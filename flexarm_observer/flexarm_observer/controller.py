@@ -332,6 +332,15 @@ class Controller:
         periods = int(periods) if self._loop.samples else 1  # nothing to hold before the first
         return self._loop.update(tip, periods)
 
+    def report_actuation(self, index: int, latency: float | None, u=None) -> None:
+        """The plant's report (``ActuationEvent``) of command ``index``: it took effect
+        ``latency`` (s) after its sample instant with the accelerations ``u`` (rad/s^2; None:
+        as sent), or was dropped (``latency`` None). ``index`` counts the commands
+        :meth:`update` returned since the last reset (0 the first). Only loops with
+        :attr:`~.loops.LoopSpec.reported_instants` use it; the others ignore it.
+        """
+        self._loop.report_actuation(int(index), latency, u)
+
 
 def measure_update_cost(design: ControllerDesign, sample_period: float,
                         samples: int = 40) -> float:

@@ -502,7 +502,7 @@ class LoopSpec:
         on them, so it has no linear loop matrix.
     reported_instants : bool
         The loop takes the plant's reports of the application instants
-        (:class:`InstantLoop`, ``Controller.report_actuation``).
+        (:class:`InstantLoop`, :meth:`~.controller.Controller.report_actuation`).
     predict_latency : bool
         :class:`InstantLoop`: ``u_k`` from the estimate predicted over the expected latency.
     online : bool
@@ -595,16 +595,3 @@ def loop_for(variant: LoopVariant | str) -> LoopSpec:
 #: realtime graph's), from the registry.
 DELAYED_ACTUATION_VARIANT = next(v for v, s in LOOPS.items()
                                  if s.predictive and not s.reported_instants)
-
-
-def report_actuation(controller, index: int, latency: float | None, u=None) -> None:
-    """Hand ``controller`` (a :class:`~.controller.Controller`) the plant's report
-    (``ActuationEvent``) of its command ``index``: it took effect ``latency`` (s) after its
-    sample instant with the accelerations ``u`` (rad/s^2; None: as sent), or was dropped
-    (``latency`` None). ``index`` counts the commands ``update`` returned since the last
-    ``reset`` (0 the first). Only loops with :attr:`LoopSpec.reported_instants` use it.
-
-    (Here rather than a ``Controller`` method so that the controller module stays as it is; the
-    loop is the controller's ``_loop``.)
-    """
-    controller._loop.report_actuation(int(index), latency, u)

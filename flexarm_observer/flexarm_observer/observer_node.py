@@ -82,7 +82,7 @@ from flexarm_plant.schema import ParameterSpec, Schema
 
 from .config import OBSERVER_SCHEMA, controller_parameters_from
 from .controller import FINE, Controller, ControllerDesign, measure_update_cost
-from .loops import loop_for, report_actuation
+from .loops import loop_for
 from .sampling import (
     LockstepAnswers,
     PlantLink,
@@ -371,10 +371,10 @@ class ObserverNode(Node):
         if index < 0 or index >= self._ctl.samples:
             return
         if msg.outcome == ActuationEvent.OUTCOME_DROPPED:
-            report_actuation(self._ctl, index, None)
+            self._ctl.report_actuation(index, None)
             return
         latency = (time_ns(msg.header.stamp) - time_ns(msg.measurement_stamp)) * 1e-9
-        report_actuation(self._ctl, index, latency,
+        self._ctl.report_actuation(index, latency,
                          (msg.theta_acceleration, msg.phi_acceleration))
 
     # -- the sample

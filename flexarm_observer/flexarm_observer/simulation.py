@@ -46,7 +46,7 @@ from flexarm_plant.simulator import DROPPED, DivergenceRule, PlantSimulator
 
 from .config import ControllerParameters, LoopVariant
 from .controller import Controller, ControllerDesign
-from .loops import COARSE, FINE, loop_for, report_actuation
+from .loops import COARSE, FINE, loop_for
 from .trajectory import (  # noqa: F401 - settling_time is re-exported for callers
     MIN_DWELL_S,
     SETTLING_BAND_DEG,
@@ -276,7 +276,7 @@ def simulate(
                                * 1e-9)
                     index = record.tag
                     assert isinstance(index, int)  # the loop's command number (submit)
-                    report_actuation(controller, index, latency)
+                    controller.report_actuation(index, latency)
             if k in missed:  # the plant holds the last command
                 periods += 1
             else:

@@ -405,7 +405,6 @@ def test_resynchronise_finds_the_joint_angles_of_a_deflected_tip(theta, phi):
 def _instant_run(variant: str, samples: int, latency_of):
     """Closed loop (fig8, 4 ms, the plant applying command k at t_k + latency_of(k)) with the
     plant's reports handed to the loop one sample later; returns outputs and estimates."""
-    from flexarm_observer.loops import report_actuation
 
     design = _design("fig8", variant)
     controller = Controller(design, 0.004)
@@ -416,7 +415,7 @@ def _instant_run(variant: str, samples: int, latency_of):
     outs, estimates, u_prev = [], [], (0.0, 0.0)
     for k in range(samples):
         if k and variant != "standard":
-            report_actuation(controller, k - 1, latency_of(k - 1))
+            controller.report_actuation(k - 1, latency_of(k - 1))
         out = controller.update(dyn.tip_position(z))
         outs.append(out)
         estimates.append(controller.estimate)
@@ -464,7 +463,6 @@ def test_instant_corrected_fine_steps_are_the_piecewise_exact_steps():
     """Fine stage (fig10, 10 ms): command 0 reported 3 ms late: the estimate at t_1 is u = 0
     over 3 ms then u_0 over 7 ms (delta_0 held), u_1 = -C alpha-hat_1, and the estimate on to
     t_2 assumes the last reported latency (u_0 over 3 ms, u_1 over 7 ms, delta_1)."""
-    from flexarm_observer.loops import report_actuation
 
     design, controller, dyn, eq = _fine_start("instant_corrected")
     z0 = dyn.static_state(eq.theta - 0.02, eq.phi + 0.03)
@@ -472,7 +470,7 @@ def test_instant_corrected_fine_steps_are_the_piecewise_exact_steps():
     out0 = controller.update(dyn.tip_position(z0))
     assert out0.switched
     u0 = (out0.theta_acceleration, out0.phi_acceleration)
-    report_actuation(controller, 0, 0.003)
+    controller.report_actuation(0, 0.003)
     z1 = dyn.static_state(eq.theta + 0.01, eq.phi - 0.02)
     out1 = controller.update(dyn.tip_position(z1))
     alpha1 = _pieces(design, start, [((0.0, 0.0), 0.003), (u0, 0.007)], out0.delta)
@@ -492,7 +490,6 @@ def test_instant_corrected_a_late_report_corrects_the_estimate_at_the_next_sampl
     """Command 0's report missing at t_1 (the last reported latency, none yet: 0, assumed) and
     arriving by t_2: the estimate at t_2 is re-propagated from t_0 with both reported instants
     (hand-computed pieces); a dropped command never acts."""
-    from flexarm_observer.loops import report_actuation
 
     design, late, dyn, eq = _fine_start("instant_corrected")
     tips = [dyn.tip_position(dyn.static_state(eq.theta - 0.02 + 0.01 * j,
@@ -505,8 +502,8 @@ def test_instant_corrected_a_late_report_corrects_the_estimate_at_the_next_sampl
     assert out1.theta_acceleration == pytest.approx(
         -float(design.control_gain[0] @ assumed[0]), rel=1e-12, abs=1e-12)
     u1 = (out1.theta_acceleration, out1.phi_acceleration)
-    report_actuation(late, 0, 0.004)
-    report_actuation(late, 1, 0.004)
+    late.report_actuation(0, 0.004)
+    late.report_actuation(1, 0.004)
     out2 = late.update(tips[2])
     alpha2 = _pieces(design, start, [((0.0, 0.0), 0.004), (u0, 0.006)], out0.delta)
     alpha2 = _pieces(design, alpha2, [(u0, 0.004), (u1, 0.006)], out1.delta)
@@ -517,7 +514,7 @@ def test_instant_corrected_a_late_report_corrects_the_estimate_at_the_next_sampl
     design, dropped, _, _ = _fine_start("instant_corrected")
     start = dropped.estimate
     out0 = dropped.update(tips[0])
-    report_actuation(dropped, 0, None)
+    dropped.report_actuation(0, None)
     out1 = dropped.update(tips[1])
     alpha1 = _pieces(design, start, [((0.0, 0.0), 0.01)], out0.delta)
     assert out1.theta_acceleration == pytest.approx(
@@ -527,13 +524,12 @@ def test_instant_corrected_a_late_report_corrects_the_estimate_at_the_next_sampl
 def test_instant_corrected_coarse_steps_follow_the_reported_instant():
     """Coarse stage (the nonlinear n-hat model): the estimate at t_1 is the integrator's u = 0
     over the reported 1 ms, then u_0 over the remaining 3 ms."""
-    from flexarm_observer.loops import report_actuation
 
     design = _design("fig8", "instant_corrected")
     controller = Controller(design, 0.004)
     tip = (1.0, 2.0, 3.0)  # the coarse stage does not read the measurement
     out = controller.update(tip)
-    report_actuation(controller, 0, 0.001)
+    controller.report_actuation(0, 0.001)
     out1 = controller.update(tip)
     integrator = PlantIntegrator(design.observer_dynamics, design.estimator_max_step)
     zhat = _case("fig8")[0].initial_state(design.observer_dynamics)
