@@ -237,7 +237,10 @@ def _run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: s
             executor.spin_until_future_complete(never, timeout_sec=0.05)
         graph.start_node("plant")
         start_plant(monitor, graph, executor, never, deadline, startup_timeout)
-        while monitor.last_state is None or monitor.last_state.status != PlantState.STATUS_RUNNING:
+        # until the plant has left WAITING (a burst of states may already end in FAULT or
+        # DIVERGED, after RUNNING states this loop did not get to see as the last one)
+        while (monitor.last_state is None
+               or monitor.last_state.status == PlantState.STATUS_WAITING):
             check()
             if time.monotonic() > deadline:
                 raise GraphError("the plant did not start running within "

@@ -167,3 +167,45 @@ def test_cli_json(tmp_path, delayed_run):
                            str(tmp_path / "missing"), "--json"], capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 2 and "no such bag" in done.stderr
+
+
+# -- a real on-arrival run over DDS ------------------------------------------------------------
+@pytest.mark.integration
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_an_on_arrival_realtime_bag_replays_to_the_runs_verdict(tmp_path, ros_env):
+    """Fig 8 at 4 ms, realtime, every command acting when it arrives (the paper's loop, no
+    actuation delay): the offline twin driven by the plant's recorded application instants
+    reaches the run's verdict. (Over loopback these runs diverge after the switch: docs/timing.md.)
+    A VM stall beyond the plant's watchdog brakes the arm instead (exit 4, reported); such a
+    run has no verdict to reproduce, but its bag must still replay."""
+    import shutil
+
+    bag = tmp_path / "bag"
+    flexarm = shutil.which("flexarm")
+    argv = [flexarm] if flexarm else [sys.executable, "-m", "flexarm_bringup.cli"]
+    run = subprocess.run(
+        [*argv, "run", "--case", "fig8", "--dt", "0.004", "--mode", "realtime", "--duration",
+         "6", "--actuation-delay", "0", "-p", "observer.loop_variant=standard",
+         "-p", "plant.damping_ratio=0.0", "--priority", "20", "--record", str(bag), "--json"],
+        env=ros_env, capture_output=True, text=True, timeout=200)
+    summary = json.loads(run.stdout)
+    assert run.returncode in (0, 3, 4), run.stderr[-3000:]
+    assert (run.returncode == 3) == (summary["fault"] == "diverged")
+    replayed = subprocess.run([*argv, "replay", str(bag), "--json"], env=ros_env,
+                              capture_output=True, text=True, timeout=200)
+    assert replayed.returncode == 0, replayed.stderr[-3000:]
+    result = json.loads(replayed.stdout)
+    inputs = result["replayed"]
+    assert inputs["application_times"] == "actuation" and inputs["commands"] > 0
+    assert inputs["variant"] == "standard"
+    run_summary, twin = result["run"], result["twin"]
+    print(f"\non arrival, 4 ms: run exit {run.returncode} ({summary['fault']}), converged "
+          f"{run_summary['converged']} / twin {twin['converged']}, diverged "
+          f"{run_summary['diverged']} / twin {twin['diverged']}, latency p50/p99 "
+          f"{summary.get('latency_p50_s')}/{summary.get('latency_p99_s')} s, max tip angle "
+          f"difference {result['max_tip_angle_difference_deg']} deg")
+    if summary["fault"] == "plant fault":
+        assert summary["fault_detail"].startswith("watchdog"), summary
+        return
+    assert result["same_verdict"], (run_summary, twin)
