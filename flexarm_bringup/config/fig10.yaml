@@ -25,7 +25,9 @@
     initial_deflection: deflected
 /**/plant:
   ros__parameters:
-    damping_ratio: 0.0  # beta of eq (92); the paper's steel value is 0.002
+    # beta of eq (92): the paper's steel value, so a long run stays put (undamped the loop is
+    # only marginally stable); flexarm reproduce runs the paper's figures at beta = 0
+    damping_ratio: 0.002
 /**/observer:
   ros__parameters:
     observer_elements: 4

@@ -40,9 +40,14 @@ ARM_PARAMETER_DEFAULTS: dict[str, Any] = {
     "initial_deflection": "deflected",
 }
 
+#: The paper's steel damping ratio beta (eq 92), the live default: undamped (beta = 0) the
+#: paper's loop is only marginally stable and a long run drifts off (docs/reproduction.md);
+#: the paper's figures are reproduced at beta = 0, passed explicitly.
+STEEL_DAMPING_RATIO = 0.002
+
 #: Plant-only parameters (the ``/**/plant`` section), with defaults.
 PLANT_PARAMETER_DEFAULTS: dict[str, Any] = {
-    "damping_ratio": 0.0,
+    "damping_ratio": STEEL_DAMPING_RATIO,
     "hub_inertia_kg_m2": 0.0,
     "hub_mass_kg": 0.0,
     "hub_length_m": 0.0,

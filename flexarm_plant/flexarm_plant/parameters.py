@@ -52,7 +52,8 @@ ARM_SCHEMA = Schema([
 
 #: The plant's own arm parameters (the ``/**/plant`` section of a case file).
 PLANT_ARM_SCHEMA = Schema([
-    _arm("damping_ratio", "structural damping ratio beta of eq (92); 0 = undamped", "",
+    _arm("damping_ratio", "structural damping ratio beta of eq (92); 0 = undamped (the paper's "
+         "figures), 0.002 = the paper's steel (the default: a long run stays put)", "",
          (0.0, 0.999)),
     _arm("hub_inertia_kg_m2", "hub transverse inertia I_h, joint torques only", "kg m^2",
          (0.0, 1.0e6)),

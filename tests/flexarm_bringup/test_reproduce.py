@@ -52,6 +52,9 @@ def test_quick_run_writes_json_and_figure(fig6_quick):
     assert stored["sections"] == {"figures": "done", "modes": "done"}
     for key in ("settling_time", "settling_band_deg", "min_dwell_s", "divergence"):
         assert key in stored["definitions"]
+    # the paper's figures at the paper's beta = 0, said so (the case files default to 0.002)
+    assert stored["definitions"]["paper_damping_ratio"] == 0.0
+    assert "beta = 0" in stored["definitions"]["damping"]
     (row,) = stored["figures"]
     assert row["case"] == "fig6" and row["loop"] == "unified" and row["damping_ratio"] == 0.0
     assert set(row["paper"]) >= {"phi_f_deg", "payload_ratio", "settling_time_s"}
@@ -80,7 +83,8 @@ def test_quick_run_writes_json_and_figure(fig6_quick):
 def test_fig6_row_equals_a_direct_simulation(fig6_quick):
     out, printed = fig6_quick
     (row,) = printed["figures"]
-    direct = simulate(*load_case("fig6"), duration=30.0)
+    # the figures are the paper's: beta = 0, whatever the case file's default
+    direct = simulate(*load_case("fig6"), duration=30.0, damping=0.0)
     summary = direct.summary_dict()
     ours = row["ours"]
     for key in (
@@ -150,3 +154,27 @@ def test_critical_files_are_validated(tmp_path):
         )
     with pytest.raises(ValueError, match="unknown section"):
         rep.reproduce(tmp_path, sections=["nope"], log=lambda _m: None)
+
+
+def test_sampled_rows_and_bisections_run_at_the_paper_beta(monkeypatch):
+    """Every figure, sampled and critical-dt run of the record passes beta = 0 explicitly,
+    whatever the case file's default."""
+    from flexarm_bringup.reproduce import runs, sections
+    from flexarm_bringup.reproduce.spec import PAPER_DAMPING, SAMPLED_RUNS
+
+    seen = []
+
+    def fake_simulate(*args, grid=(), **kwargs):
+        seen.append(kwargs.get("damping"))
+        raise RuntimeError("stop")
+
+    import flexarm_observer.simulation as simulation
+    import flexarm_observer.stability as stability
+
+    monkeypatch.setattr(simulation, "simulate", fake_simulate)
+    monkeypatch.setattr(stability, "find_critical_sample_period", fake_simulate)
+    for call in (lambda: runs.figure_row("fig8"), lambda: runs.sampled_row(SAMPLED_RUNS[0]),
+                 lambda: sections._bisect("fig8", "standard")):
+        with pytest.raises(RuntimeError, match="stop"):
+            call()
+    assert seen == [PAPER_DAMPING] * 3 and PAPER_DAMPING == 0.0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -25,12 +26,20 @@ from flexarm_observer.stability import (
     spectral_radius,
 )
 
-FIG10 = load_case("fig10")
+
+
+def _paper_case(case: str):
+    """The case file's arm at the paper's beta = 0 (the case files default to the steel 0.002):
+    the critical dt and windows here are the paper's (docs/timing.md)."""
+    arm_case, params = load_case(case)
+    return replace(arm_case, arm=replace(arm_case.arm, damping_ratio=0.0)), params
+
+
+FIG10 = _paper_case("fig10")
 
 
 def _design(case: str) -> ControllerDesign:
-    arm_case, params = load_case(case)
-    return ControllerDesign.from_case(arm_case, params)
+    return ControllerDesign.from_case(*_paper_case(case))
 
 
 def test_linear_windows_of_fig10_are_bracketed_and_their_worst_points_are_inside():
@@ -126,7 +135,7 @@ def test_nothing_fails_gives_no_critical():
 def test_fig10_fails_below_42_ms():
     """The coarse grid (30, 50 ms) converges at both ends; the linear window at 41.6-41.9 ms
     is where the nonlinear loop fails."""
-    result = find_critical_sample_period(*load_case("fig10"), grid=(0.03, 0.05), tolerance=1e-4,
+    result = find_critical_sample_period(*FIG10, grid=(0.03, 0.05), tolerance=1e-4,
                                          duration=40.0)
     assert result.critical_sample_period is not None
     assert 0.0416 < result.critical_sample_period < 0.042
@@ -137,7 +146,7 @@ def test_fig10_fails_below_42_ms():
     assert any(p["role"] == "window_worst" and not p["converged"] for p in result.scan)
     assert result.runs == len(result.scan)
     # the grid's other end converges: a search on the grid alone finds no failure
-    assert simulate(*load_case("fig10"), sample_period=0.05, duration=40.0).converged
+    assert simulate(*FIG10, sample_period=0.05, duration=40.0).converged
 
 
 @pytest.mark.slow

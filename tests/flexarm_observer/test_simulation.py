@@ -247,13 +247,15 @@ def test_linear_sampled_loop_tends_to_the_continuous_loop():
     base = plant.size + design.linear.size
     assert sizes[LoopVariant.STANDARD] == base and sizes[LoopVariant.DELAY_U] == base + 1
     assert sizes[LoopVariant.DELAY_U_DELTA] == base + 2
-    scan = scan_linear(design, np.arange(0.040, 0.0431, 0.0001))  # windows are ~0.3 ms wide
+    # the paper's critical dt: beta = 0 (the case file's default is the steel 0.002)
+    scan = scan_linear(design, np.arange(0.040, 0.0431, 0.0001), damping=0.0)  # ~0.3 ms wide
     assert scan.critical_sample_period == pytest.approx(0.04164, abs=2e-4)
     assert scan.crossings[0]["direction"] == "unstable"
 
 
 def test_stability_report_format(tmp_path):
-    report = stability_report("fig10", (0.0410, 0.0425, 0.0001), design=_design("fig10"))
+    report = stability_report("fig10", (0.0410, 0.0425, 0.0001), design=_design("fig10"),
+                              damping=0.0)  # the paper's critical dt: beta = 0
     out = report.to_dict()
     assert {"case", "critical_sample_period_s", "scan"} <= set(out)
     assert out["case"] == "fig10" and len(out["scan"]) == 16

@@ -42,7 +42,9 @@ def register(subparsers) -> None:
     p.add_argument("--unified", action="store_true", help="force the unified (continuous) loop")
     p.add_argument("--duration", type=float, default=None,
                    help="simulated time (s); default 30 (Figs 10/11: 40)")
-    p.add_argument("--damping", type=float, default=None, help="plant damping ratio beta")
+    p.add_argument("--damping", type=float, default=None,
+                   help="plant damping ratio beta (default: the case file's, 0.002; the "
+                        "paper's figures are at 0)")
     p.add_argument("--initial", choices=["deflected", "undeformed"], default=None)
     p.add_argument("--variant", default=None, help=variants)
     p.add_argument("--actuation-delay", type=float, default=None, metavar="S",
@@ -103,6 +105,9 @@ def cmd_simulate(args) -> int:
                       duration=duration, damping=args.damping, initial=args.initial,
                       variant=args.variant, unified=True if args.unified else None)
     record = result.summary_dict()
+    # the plant's beta of this run: the case file's (0.002, the paper's steel) unless --damping
+    record["damping_ratio"] = float(
+        arm_case.arm.damping_ratio if args.damping is None else args.damping)
     if args.out:
         files = result.save(Path(args.out))
         print(f"wrote {', '.join(str(f) for f in files.values())}", file=sys.stderr)

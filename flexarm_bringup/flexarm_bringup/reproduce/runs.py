@@ -10,7 +10,14 @@ from typing import Any
 
 import numpy as np
 
-from .spec import BANDS_DEG, DAMPING, ENVELOPE_WINDOW_S, PAPER_FIGURES, run_duration
+from .spec import (
+    BANDS_DEG,
+    DAMPING,
+    ENVELOPE_WINDOW_S,
+    PAPER_DAMPING,
+    PAPER_FIGURES,
+    run_duration,
+)
 
 
 def run_record(result, bands: Sequence[float] = BANDS_DEG) -> dict[str, Any]:
@@ -46,12 +53,13 @@ def plot_run(result, path: Path, title: str | None = None) -> None:
 
 def figure_row(
     case: str,
-    damping: float | None = None,
+    damping: float = PAPER_DAMPING,
     initial: str | None = None,
     duration: float | None = None,
 ) -> tuple[dict[str, Any], Any]:
     """One row of the Figs 6-10 table: the unified run of ``case`` beside the paper's numbers.
 
+    ``damping`` is the plant's beta, the paper's 0 unless given (never the case file's).
     Returns ``(row, result)``; ``row`` has ``case``, ``damping_ratio``, ``initial``,
     ``paper`` (the paper's phi^f, R, t_s), ``ours`` (:func:`run_record` plus ``payload_ratio``).
     """
@@ -68,7 +76,7 @@ def figure_row(
     row = {
         "case": case,
         "loop": "unified",
-        "damping_ratio": float(arm_case.arm.damping_ratio if damping is None else damping),
+        "damping_ratio": float(damping),
         "initial": arm_case.initial_deflection if initial is None else initial,
         "paper": PAPER_FIGURES.get(case),
         "ours": ours,
@@ -77,7 +85,7 @@ def figure_row(
 
 
 def sampled_row(spec: Mapping[str, Any]) -> tuple[dict[str, Any], Any]:
-    """One sampled run of :data:`SAMPLED_RUNS`: ``(row, result)``."""
+    """One sampled run of :data:`SAMPLED_RUNS` at the paper's beta = 0: ``(row, result)``."""
     from flexarm_observer.simulation import simulate
 
     from ..cases import load_case
@@ -86,6 +94,7 @@ def sampled_row(spec: Mapping[str, Any]) -> tuple[dict[str, Any], Any]:
         *load_case(spec["case"]),
         sample_period=spec["dt"],
         duration=run_duration(spec["case"]),
+        damping=PAPER_DAMPING,
         variant=spec["variant"],
         unified=False,
     )
@@ -95,6 +104,7 @@ def sampled_row(spec: Mapping[str, Any]) -> tuple[dict[str, Any], Any]:
         "arm": spec["arm"],
         "paper": spec["paper"],
         "paper_settling_time_s": spec.get("paper_settling_time_s"),
+        "damping_ratio": PAPER_DAMPING,
         "ours": run_record(result),
     }
     return row, result

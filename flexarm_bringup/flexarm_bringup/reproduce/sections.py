@@ -28,6 +28,7 @@ from .spec import (
     LONG_SECTIONS,
     NONLINEAR_LOW_GRID,
     NONLINEAR_VARIANTS,
+    PAPER_DAMPING,
     SAMPLED_RUNS,
     SECTIONS,
     UNIFIED_CASES,
@@ -92,6 +93,13 @@ def definitions() -> dict[str, Any]:
             f"or a joint-angle error above {DIVERGENCE_ANGLE_DEG:g} deg"
         ),
         "converged": "settled in the band within the run (30 s; 40 s for Figs 10/11)",
+        "damping": (
+            f"every figure, sampled and critical-dt run has the paper's beta = {PAPER_DAMPING:g} "
+            f"(passed explicitly; the case files' default is the steel beta = {DAMPING:g}); the "
+            f"damping, coarse_only and modes sections use beta = {DAMPING:g}, the linear "
+            "section both"
+        ),
+        "paper_damping_ratio": PAPER_DAMPING,
         "linear_growth_threshold_1_s": GROWTH_THRESHOLD,
         "linear_fine_grid": (
             f"step min(pi / ({LINEAR_FINE_DIVISIONS} omega_max), {LINEAR_FINE_MAX_STEP_S:g} s)"
@@ -221,7 +229,7 @@ def linear_section(run: Reproduction) -> None:
     from ..cases import load_case
 
     variants = ("standard", "estimator_closed") if run.quick else LINEAR_VARIANTS
-    dampings = (0.0,) if run.quick else (0.0, DAMPING)
+    dampings = (PAPER_DAMPING,) if run.quick else (PAPER_DAMPING, DAMPING)
     marks = {"fig8": (0.004, 0.005, 0.010), "fig10": (0.010,)}
     rows = []
     for case in run.chosen:
@@ -232,7 +240,7 @@ def linear_section(run: Reproduction) -> None:
                 t0 = time.perf_counter()
                 record, coarse_scan, fine_scan = linear_critical(design, variant, beta)
                 record["case"] = case
-                if beta == 0.0 and variant in ("standard", "estimator_closed"):
+                if beta == PAPER_DAMPING and variant in ("standard", "estimator_closed"):
                     plotted[variant] = (coarse_scan, fine_scan)
                     record["scan_coarse"] = [
                         [float(d), float(r)] for d, r in zip(coarse_scan.dts, coarse_scan.radii)
@@ -255,12 +263,14 @@ def _bisect(case: str, variant: str) -> dict[str, Any]:
     # diverging runs overflow before the divergence test stops them: quiet
     with np.errstate(over="ignore", invalid="ignore"):
         record = find_critical_sample_period(
-            *load_case(case), variant=variant, duration=run_duration(case)).to_dict()
+            *load_case(case), variant=variant, duration=run_duration(case),
+            damping=PAPER_DAMPING).to_dict()
         record["source"] = "computed"
         if record["last_converged_s"] is None:  # fails on the whole default grid
             grid = NONLINEAR_LOW_GRID + tuple(default_grid)
             record = find_critical_sample_period(
                 *load_case(case), variant=variant, duration=run_duration(case), grid=grid,
+                damping=PAPER_DAMPING,
             ).to_dict()
             record["source"] = "computed (grid extended below 1 ms)"
     return record

@@ -112,8 +112,13 @@ SAMPLED_RUNS: tuple[dict[str, Any], ...] = (
     },
 )
 
-#: The paper's steel value of beta (eq 92).
+#: The paper's steel value of beta (eq 92) (also the case files' default since the loop stays
+#: put with it; the damping, coarse-only and modes sections use it).
 DAMPING = 0.002
+#: The beta of the paper's figures: every run of the record that reproduces a figure or a
+#: critical dt passes it explicitly, whatever the case files' default (the paper's runs are
+#: undamped: it calls damping "not so important" and adds it only in its closing remarks).
+PAPER_DAMPING = 0.0
 #: Band widths (deg) of the settling-time sensitivity; 0.1 is the definition used everywhere.
 BANDS_DEG = (0.05, 0.1, 0.2, 0.5, 1.0)
 #: Coarse control only (beta = 0.002): simulated time (s).
