@@ -101,3 +101,78 @@ def test_reproduce_quick_says_where_it_writes_and_git_ignores_it(tmp_path):
     ignored = subprocess.run(["git", "check-ignore", "-q", "out/reproduce/x.json"],
                              cwd=REPO_ROOT, check=False)
     assert ignored.returncode == 0
+
+
+def _run_processes(work) -> dict[int, str]:
+    """The processes a run started, by PID: their command lines name its own work dir."""
+    import os
+    from pathlib import Path
+
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if str(work) + "/" in cmdline:
+            found[int(entry.name)] = cmdline
+    return found
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_sigint_during_start_up_exits_130_with_a_summary_and_a_readable_bag(tmp_path, ros_env):
+    """``flexarm run --record`` interrupted before the plant starts (the recorder ready, the
+    runner waiting for the observer): exit 130, the summary with fault "interrupted", nothing
+    left running, and a closed bag that ``flexarm analyze`` opens: it holds no flexarm message
+    yet, which analyze says in one line (exit 2) naming the bag's topics."""
+    import os
+    import signal
+    import time
+
+    flexarm = shutil.which("flexarm")
+    assert flexarm, "flexarm is not on PATH: run the suite through env.sh (make test)"
+    bag, work = tmp_path / "bag", tmp_path / "work"
+    out, err = open(tmp_path / "run.json", "wb"), open(tmp_path / "run.log", "wb")  # noqa: SIM115
+    proc = subprocess.Popen(
+        [flexarm, "run", "--case", "fig8", "--dt", "0.004", "--mode", "lockstep",
+         "--duration", "5", "--record", str(bag), "--work-dir", str(work), "--json"],
+        env=ros_env, stdout=out, stderr=err, stdin=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120.0
+        while not (work / "recorder-ready.json").exists():
+            assert proc.poll() is None and time.monotonic() < deadline, (
+                (tmp_path / "run.log").read_text(errors="replace"))
+            time.sleep(0.01)
+        started = _run_processes(work)
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        out.close()
+        err.close()
+        left = _run_processes(work)
+        for pid in left:
+            os.kill(pid, signal.SIGKILL)
+    log = (tmp_path / "run.log").read_text(errors="replace")
+    assert not any("flexarm_plant" in c for c in started.values()), "the plant had started"
+    assert not left, f"left running: {left}\n{log[-2000:]}"
+    assert rc == 130, log[-3000:]
+    assert "Traceback" not in log, log[-3000:]
+    summary = json.loads((tmp_path / "run.json").read_text())
+    assert summary["fault"] == "interrupted" and summary["interrupted"] is True
+    assert summary["final_state"] is None and summary["samples"] == 0
+    assert summary["bag"] == str(bag)
+    assert (bag / "metadata.yaml").is_file()  # closed by the recorder
+    analyzed = subprocess.run([flexarm, "analyze", str(bag), "--json"], env=ros_env,
+                              capture_output=True, text=True, timeout=120)
+    if analyzed.returncode != 0:  # opened and read: no flexarm message in it yet
+        assert analyzed.returncode == 2, analyzed.stderr
+        assert "no flexarm messages" in analyzed.stderr and "(topics: " in analyzed.stderr
+        assert "Traceback" not in analyzed.stderr
+        assert len(analyzed.stderr.strip().splitlines()) == 1, analyzed.stderr
+    else:
+        assert json.loads(analyzed.stdout)["bag"]["path"] == str(bag)
