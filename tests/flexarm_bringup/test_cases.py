@@ -63,7 +63,8 @@ def test_every_case_file_has_the_paper_steel_damping_as_the_plant_default():
 def test_fig8_at_the_defaults_stays_in_the_band_for_600_s():
     """At the case file's defaults (beta = 0.002) Fig 8 at 4 ms settles and then stays inside
     the 0.1 deg band to the end of a 600 s run (undamped, the paper's loop is only marginally
-    stable: a 400 s lockstep run diverged at 344 s). 25 s offline on an idle core here (126 s under load)."""
+    stable: a 400 s lockstep run diverged at 344 s). 25 s offline on an idle core here (126 s
+    under load)."""
     import math
 
     import numpy as np

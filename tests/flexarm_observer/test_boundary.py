@@ -27,7 +27,6 @@ from flexarm_observer.stability import (
 )
 
 
-
 def _paper_case(case: str):
     """The case file's arm at the paper's beta = 0 (the case files default to the steel 0.002):
     the critical dt and windows here are the paper's (docs/timing.md)."""
