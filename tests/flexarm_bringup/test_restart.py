@@ -123,10 +123,14 @@ class Listener:
 def _rearm(listener, timeout: float = 10.0):
     from std_srvs.srv import Trigger
 
-    client = listener.node.create_client(Trigger, "/plant/rearm")
+    return _call(listener, Trigger, "/plant/rearm", timeout)
+
+
+def _call(listener, service_type, name: str, timeout: float = 10.0):
+    client = listener.node.create_client(service_type, name)
     try:
         assert client.wait_for_service(timeout_sec=timeout)
-        future = client.call_async(Trigger.Request())
+        future = client.call_async(service_type.Request())
         listener.executor.spin_until_future_complete(future, timeout_sec=timeout)
         result = future.result()
         assert result is not None, "no answer from ~/rearm"
@@ -160,9 +164,11 @@ def test_observer_killed_after_the_switch_faults_then_a_new_one_resumes_after_re
         plant = _start(spawn, tmp_path, nodes, "plant", PRIORITY, "plant")
         first = _start(spawn, tmp_path, nodes, "observer", PRIORITY, "observer1")
         # the first observer's loop past the fine switch and settled, in fine control
-        listener.spin_until(lambda: any(m.mode == cmd_type.MODE_FINE for _, m in commands)
-                            and states and states[-1].status != ps.STATUS_WAITING
-                            and states[-1].time > KILL_AFTER, 120.0, (plant, first))
+        listener.spin_until(lambda: states and (
+            states[-1].status == ps.STATUS_FAULT
+            or (any(m.mode == cmd_type.MODE_FINE for _, m in commands)
+                and states[-1].status == ps.STATUS_RUNNING and states[-1].time > KILL_AFTER)),
+            120.0, (plant, first))
         # a VM stall beyond the watchdog may have braked it already: the kill follows anyway
         early_fault = states[-1].status == ps.STATUS_FAULT
         session = states[-1].session
@@ -196,6 +202,7 @@ def test_observer_killed_after_the_switch_faults_then_a_new_one_resumes_after_re
         assert states[-1].status == ps.STATUS_FAULT and states[-1].session == session
         before_rearm = len(events)
 
+        rearm_called = time.monotonic()
         result = _rearm(listener)
         rearmed = time.monotonic()
         assert result.success, result.message
@@ -242,6 +249,9 @@ def test_observer_killed_after_the_switch_faults_then_a_new_one_resumes_after_re
             for e in [e for e in events if e.session != session][:40])
         print(f"re-armed loop:\n{trace}\ncommands:\n{sent}\nactuation:\n{applied}")
     assert not diverged, (
+        ("the plant had faulted (VM stall) in the fine transient before the kill, where a "
+         "re-arm diverges (module docstring); " if early_fault and fault.time < KILL_AFTER
+         else "") +
         f"diverged at plant t {diverged[0].time:.3f} s (re-armed at {rearm_time:.3f} s): "
         f"{diverged[0].reason}\nplant:\n{plant.output()[-2500:]}\nobserver 2:\n"
         f"{second.output()[-2500:]}")
@@ -260,7 +270,7 @@ def test_observer_killed_after_the_switch_faults_then_a_new_one_resumes_after_re
     dropped_old = [e for e in old if e.outcome == outcome.OUTCOME_DROPPED]
     new_commands = [m for t, m in commands if t >= started]
     assert new_commands and all(m.session == new_session for m in new_commands)
-    assert all(t >= rearmed for t, m in commands if t >= started)
+    assert all(t >= rearm_called for t, m in commands if t >= started)
 
     second_fault = [s for s in states[rearm_index:] if s.status == ps.STATUS_FAULT]
     if early_fault:
@@ -299,3 +309,86 @@ def test_observer_killed_after_the_switch_faults_then_a_new_one_resumes_after_re
           f"max error in the last {FINAL_WINDOW:g} s {err[t >= t[-1] - FINAL_WINDOW].max():.3g} "
           "deg")
     assert err[t >= t[-1] - FINAL_WINDOW].max() <= BAND_DEG
+
+
+#: Plant time (s) of each lockstep session (the stop time; the plant runs ~4 s of it per wall
+#: second, so the first session is always killed well before its end).
+LOCKSTEP_DURATION = 20.0
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_lockstep_observer_killed_waits_then_a_reset_runs_as_offline(spawn, tmp_path,
+                                                                      rclpy_context):
+    """Lockstep has no watchdog: with its observer killed the plant waits on its pending
+    measurement (plant time frozen, no FAULT) and re-sends it; ~/rearm is refused (not in FAULT).
+    A new observer answers those re-sent measurements without a session (0: it never saw a
+    WAITING state), and the plant drops every such command ("foreign session"): plant time stays
+    frozen. ~/reset starts a new session at t = 0, and the new observer's run ends where the
+    offline loop ends (1e-9), as a fresh start does."""
+    from flexarm_bringup.cases import load_case
+    from flexarm_interfaces.srv import Reset
+    from flexarm_observer.simulation import simulate
+
+    _, nodes = launch({"case": "fig8", "mode": "lockstep", "sample_period": "0.004",
+                       "duration": str(LOCKSTEP_DURATION)})
+    listener = Listener(rclpy_context)
+    ps = listener.PlantState
+    states, commands = listener.states, listener.commands
+    try:
+        plant = _start(spawn, tmp_path, nodes, "plant", {}, "plant")
+        first = _start(spawn, tmp_path, nodes, "observer", {}, "observer1")
+        listener.spin_until(lambda: states and states[-1].status == ps.STATUS_RUNNING
+                            and states[-1].time > 0.2, 120.0, (plant, first))
+        session = states[-1].session
+        os.killpg(first.proc.pid, signal.SIGKILL)
+        first.proc.wait(timeout=10.0)
+        # this listener may lag the lockstep plant: read until no state comes for 1 s
+        count = -1
+        while count != len(states):
+            count = len(states)
+            listener.spin_for(1.0)
+        frozen = states[-1].time
+        assert frozen < LOCKSTEP_DURATION - 0.5, "the first session ran to its end before the kill"
+        second = _start(spawn, tmp_path, nodes, "observer", {}, "observer2")
+        started = time.monotonic()
+        listener.spin_until(lambda: "observer ready: case" in second.output()
+                            and listener.node.count_publishers("joint_command") >= 1,
+                            120.0, (plant, second))
+        before = len(listener.events)
+        listener.spin_for(1.5)
+        assert states[-1].time == frozen and states[-1].session == session
+        assert all(s.status in (ps.STATUS_WAITING, ps.STATUS_RUNNING) for s in states), (
+            "a FAULT in lockstep")
+        early = [m for t, m in commands if t >= started]
+        assert all(m.session == 0 for m in early), [m.session for m in early]
+        drops = listener.events[before:]
+        outcome = listener.ActuationEvent
+        assert all(e.outcome == outcome.OUTCOME_DROPPED and "foreign session" in e.reason
+                   for e in drops), [(e.outcome, e.reason) for e in drops]
+        refused = _rearm(listener)
+        assert not refused.success and "not in FAULT" in refused.message, refused.message
+        reset = _call(listener, Reset, "/plant/reset")
+        assert reset.success, reset.message
+        reset_at = time.monotonic()
+        listener.spin_until(lambda: "stop time reached" in plant.output(), 120.0,
+                            (plant, second))
+    finally:
+        listener.spin_for(0.3)
+        listener.close()
+    assert plant.stop() == 0, plant.output()[-3000:]
+    second.stop()
+    report = _report(plant)
+    assert report["status"] == "hold" and report["resets"] == 1 and report["faults"] == 0
+    assert report["session"] != session
+    new_commands = [m for t, m in commands if t >= reset_at + 1.0]
+    assert new_commands and all(m.session == report["session"] for m in new_commands)
+    print(f"\nkilled: plant time frozen at {frozen:.3f} s; the new observer's session-0 "
+          f"commands before the reset: {len(early)} seen, {len(drops)} dropped by the plant "
+          f"(report foreign_commands {report.get('foreign_commands')}); after the reset the run "
+          f"ended at {report['plant_time_s']:.3f} s")
+    want = simulate(*load_case("fig8"), sample_period=0.004,
+                    duration=LOCKSTEP_DURATION).final_state
+    got = report["final_state"]
+    for key in ("theta", "phi", "theta_dot", "phi_dot"):
+        assert got[key] == pytest.approx(want[key], abs=1e-9), key
