@@ -97,10 +97,16 @@ def node_parameters(name: str, node: str) -> dict[str, Any]:
     return merged
 
 
-def load_case(name: str) -> tuple[ArmCase, ControllerParameters]:
-    """The plant case and the controller parameters of case ``name`` (or a YAML path)."""
+def load_case(name: str, damping: float | None = None) -> tuple[ArmCase, ControllerParameters]:
+    """The plant case and the controller parameters of case ``name`` (or a YAML path).
+
+    ``damping``: the plant's damping ratio beta (eq 92) instead of the case file's.
+    """
     from flexarm_observer.config import controller_parameters_from
     from flexarm_plant.case import arm_case_from_parameters
 
-    arm_case = arm_case_from_parameters(node_parameters(name, "plant"))
+    plant = node_parameters(name, "plant")
+    if damping is not None:
+        plant = {**plant, "damping_ratio": float(damping)}
+    arm_case = arm_case_from_parameters(plant)
     return arm_case, controller_parameters_from(node_parameters(name, "observer"))

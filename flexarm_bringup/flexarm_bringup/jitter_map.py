@@ -101,6 +101,7 @@ class JitterMapConfig:
     variant: str | None = None
     initial: str | None = None
     mean_square: bool = False
+    damping: float | None = None  # the plant's beta (eq 92); None: the case file's
 
     def __post_init__(self) -> None:
         for spelling in self.models:
@@ -155,7 +156,7 @@ class JitterMapConfig:
 def _specs(config: JitterMapConfig):
     from .cases import load_case
 
-    arm_case, case_params = load_case(config.case)
+    arm_case, case_params = load_case(config.case, damping=config.damping)
     cells = []
     for model in config.models:
         for jitter in config.rows(model):
@@ -199,7 +200,7 @@ def run_jitter_map(config: JitterMapConfig, executor, progress=None) -> dict[str
 
     from .cases import load_case
 
-    arm_case, case_params = load_case(config.case)
+    arm_case, case_params = load_case(config.case, damping=config.damping)
     _, params, design = _design_for(PointSpec(arm_case, config.dts[0], 1.0,
                                               variant=config.variant, initial=config.initial,
                                               controller_params=case_params))

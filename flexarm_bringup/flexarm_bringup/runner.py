@@ -17,6 +17,7 @@ Process orchestration only (no rclpy in this module):
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -26,6 +27,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -178,6 +180,35 @@ class NodeProcess:
         return self.popen.poll()
 
 
+@contextlib.contextmanager
+def _deferred_interrupts():
+    """SIGINT and SIGTERM that arrive inside the block act at its end (main thread only).
+
+    The handlers are swapped, not the signal mask: a child forked inside would inherit a
+    blocked mask.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[tuple[int, Any]] = []
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in previous:
+        signal.signal(sig, lambda signum, frame: pending.append((signum, frame)))
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for signum, frame in pending[:1]:
+            handler = previous[signum]
+            if callable(handler):
+                handler(signum, frame)
+            elif handler == signal.SIG_DFL and signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(signum)
+
+
 def _spawn(name: str, argv: list[str], env: Mapping[str, str], log_dir: Path) -> NodeProcess:
     log_path = log_dir / f"{name}.log"
     with open(log_path, "wb") as log:
@@ -188,8 +219,9 @@ def _spawn(name: str, argv: list[str], env: Mapping[str, str], log_dir: Path) ->
 
 
 #: The realtime graph's actuation delay (s). The observer models it (``delay_compensated``), so it
-#: can exceed the VM's stalls (10-25 ms seen) at little cost: offline, Fig 8 settles in 5.68 s at
-#: dt = 4 ms and 5.73 s at 1 ms with it (5.18 s and 5.49 s without any delay).
+#: can exceed the VM's stalls (10-25 ms seen) at little cost: offline at the paper's beta = 0,
+#: Fig 8 settles in 5.68 s at dt = 4 ms and 5.73 s at 1 ms with it (5.18 s and 5.49 s without
+#: any delay); at the default beta = 0.002, 5.72 s at 4 ms.
 REALTIME_ACTUATION_DELAY = 0.012
 
 #: The realtime plant's default measurement rate (its parameter ``measurement_rate_hz``).
@@ -341,7 +373,8 @@ class Graph:
             side = self.SIDES[name]
             argv = self.namespaces.command(side, argv)
             env = self.namespaces.environment(side, env)
-        self.processes[name] = process = _spawn(name, argv, env, self.work_dir)
+        with _deferred_interrupts():  # a Ctrl-C between fork and this line would orphan it
+            self.processes[name] = process = _spawn(name, argv, env, self.work_dir)
         return process
 
     def __enter__(self) -> Graph:

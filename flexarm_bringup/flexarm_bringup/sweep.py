@@ -91,6 +91,8 @@ class SweepConfig:
     out: str | None = None
     domain_ids: list[int] = field(default_factory=list)
     extra_params: list[str] = field(default_factory=list)
+    #: the plant's damping ratio beta (eq 92); None: the case file's
+    damping: float | None = None
     #: the link between plant and observer of every DDS run (a ``flexarm_bringup.link.
     #: LinkConfig``, from :func:`~.run_options.link_options`), or None: no relay
     link: Any = None
@@ -410,6 +412,7 @@ class SweepResult:
         return {
             "case": c.case, "mode": c.mode, "actuation": c.actuation or "default",
             "variant": c.variant, "initial": c.initial, "duration_s": c.duration,
+            "damping_ratio": c.damping,
             "repeats": c.repeats, "link": self.link(),
             "priority": c.priority if c.mode == "realtime" else None,
             "run_count": runs, "faulted_runs": faulted,
@@ -451,7 +454,7 @@ def run_sweep(config: SweepConfig, executor=None, progress: ProgressBar | None =
     c = config
     from .cases import load_case
 
-    arm_case, case_params = load_case(c.case)
+    arm_case, case_params = load_case(c.case, damping=c.damping)
     base = PointSpec(case=arm_case, sample_period=c.dts[0], duration=float(c.duration or 0.0),
                      variant=c.variant, initial=c.initial,
                      actuation=None if c.mode != "offline" else c.actuation,
@@ -491,9 +494,12 @@ def run_sweep(config: SweepConfig, executor=None, progress: ProgressBar | None =
             Path(record_dir).mkdir(parents=True, exist_ok=True)
 
         def make(dt: float):
+            extra = tuple(c.extra_params)
+            if c.damping is not None:
+                extra = (f"plant.damping_ratio={c.damping!r}", *extra)
             return DdsPoint(c.case, float(dt), c.mode, float(c.duration or 0.0), c.repeats,
                             c.actuation, c.variant, c.initial, record_dir,
-                            tuple(c.extra_params), c.link, c.netns, c.priority)
+                            extra, c.link, c.netns, c.priority)
         name = f"flexarm run x{pool.size} (domains {ids})"
 
     def map_fn(fn, items):

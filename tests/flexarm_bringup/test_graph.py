@@ -542,3 +542,17 @@ def test_an_interrupted_run_exits_130_with_the_summary(spawn, ros_env, rclpy_con
     assert run["fault"] == "interrupted" and run["interrupted"]
     assert run["final_state"] is not None
     assert not list(tmp_path.glob("flexarm-run-*"))
+
+
+def test_an_interrupt_during_a_spawn_acts_after_the_process_is_registered():
+    import signal as _signal
+
+    from flexarm_bringup.runner import _deferred_interrupts
+
+    registered = []
+    with pytest.raises(KeyboardInterrupt):
+        with _deferred_interrupts():
+            _signal.raise_signal(_signal.SIGINT)  # what a Ctrl-C inside Popen would be
+            registered.append("recorder")  # still runs: the interrupt waits for the block end
+    assert registered == ["recorder"]
+    assert _signal.getsignal(_signal.SIGINT) is _signal.default_int_handler

@@ -173,13 +173,13 @@ def _verdicts(result):
 
 @pytest.mark.slow
 def test_offline_sweep_matches_direct_runs_and_bisects():
-    config = SweepConfig("fig10", parse_dt_range(FIG10_POINTS), tolerance=5e-5)
+    config = SweepConfig("fig10", parse_dt_range(FIG10_POINTS), damping=0.0, tolerance=5e-5)
     with LocalExecutor(2) as executor:
         result = run_sweep(config, executor)
     verdicts = _verdicts(result)
     for dt in parse_dt_range(FIG10_POINTS):
-        assert verdicts[round(dt, 9)] == simulate(*load_case("fig10"), sample_period=dt,
-                                                  duration=40.0).converged
+        direct = simulate(*load_case("fig10", damping=0.0), sample_period=dt, duration=40.0)
+        assert verdicts[round(dt, 9)] == direct.converged
     assert verdicts[0.0415] and not verdicts[0.04175] and verdicts[0.042]
     lo, hi = result.bracket_s
     assert lo < hi <= lo + 5e-5 and result.critical_sample_period_s == hi
@@ -193,7 +193,8 @@ def test_offline_sweep_matches_direct_runs_and_bisects():
 def test_dask_local_cluster_gives_the_local_results():
     from dask.distributed import Client, LocalCluster
 
-    config = SweepConfig("fig10", parse_dt_range(FIG10_POINTS), bisect=False, windows=False)
+    config = SweepConfig("fig10", parse_dt_range(FIG10_POINTS), damping=0.0, bisect=False,
+                         windows=False)
     with LocalExecutor(2) as executor:
         local = run_sweep(config, executor)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
@@ -217,9 +218,9 @@ def test_lockstep_sweep_gives_the_offline_verdicts(ros_env, tmp_path, monkeypatc
     for key in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
         monkeypatch.setenv(key, ros_env[key])
     dts = parse_dt_range(FIG10_POINTS)
-    offline = run_sweep(SweepConfig("fig10", dts, bisect=False, windows=False))
-    lockstep = run_sweep(SweepConfig("fig10", dts, mode="lockstep", bisect=False, windows=False,
-                                     domain_ids=[int(ros_env["ROS_DOMAIN_ID"])]))
+    offline = run_sweep(SweepConfig("fig10", dts, damping=0.0, bisect=False, windows=False))
+    lockstep = run_sweep(SweepConfig("fig10", dts, damping=0.0, mode="lockstep", bisect=False,
+                                     windows=False, domain_ids=[int(ros_env["ROS_DOMAIN_ID"])]))
     assert all(not r.get("error") for p in lockstep.points for r in p["runs"])
     assert _verdicts(lockstep) == _verdicts(offline)
     assert set(_verdicts(offline).values()) == {True, False}
@@ -234,8 +235,8 @@ def test_cli_writes_json_table_and_png(tmp_path):
     out = tmp_path / "sweep"
     done = subprocess.run(
         [sys.executable, "-m", "flexarm_bringup.cli", "sweep", "--case", "fig10",
-         "--dt-range", "0.0415:0.042:0.00025", "--no-bisect", "--jobs", "2", "--out", str(out),
-         "--json"], capture_output=True, text=True, timeout=300)
+         "--dt-range", "0.0415:0.042:0.00025", "--damping", "0", "--no-bisect", "--jobs", "2",
+         "--out", str(out), "--json"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     data = json.loads(done.stdout)
     assert data["critical_sample_period_s"] == pytest.approx(0.04175)
@@ -244,6 +245,7 @@ def test_cli_writes_json_table_and_png(tmp_path):
     assert "ETA" in done.stderr
     assert (out / "sweep.png").stat().st_size > 0
     assert json.loads((out / "sweep.json").read_text())["points"] == data["points"]
+    assert data["damping_ratio"] == 0.0
 
 
 #: Fig 8 at 4 ms converges within 8 s (t_s 5.18 s offline); at 13.9 ms it diverges early.

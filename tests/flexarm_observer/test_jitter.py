@@ -22,7 +22,7 @@ DT = 0.004
 
 @pytest.fixture(scope="module")
 def fig8():
-    arm_case, params = load_case("fig8")
+    arm_case, params = load_case("fig8", damping=0.0)  # the paper's beta
     design = ControllerDesign.from_case(arm_case, params)
     return design, plant_linear_model(design)
 
@@ -79,7 +79,7 @@ def test_mean_square_of_a_constant_delay_is_the_deterministic_growth(fig8):
 
 
 def test_a_long_constant_delay_lowers_the_critical_dt():
-    arm_case, params = load_case("fig10")
+    arm_case, params = load_case("fig10", damping=0.0)  # 41.64 ms is the paper's beta = 0
     design = ControllerDesign.from_case(arm_case, params)
     none = constant_delay_critical(design, 0.0, 0.035, 0.045, step=1e-4)
     assert none == pytest.approx(0.04164, abs=1e-4)

@@ -15,6 +15,8 @@ def _add_map_options(p, standalone: bool) -> None:
         p.add_argument("--dt-range", required=True, metavar="A:B:STEP", help="sample periods (s)")
         p.add_argument("--variant", default=None, help="observer loop variant")
         p.add_argument("--initial", choices=("deflected", "undeformed"), default=None)
+        p.add_argument("--damping", type=float, default=None, metavar="BETA",
+                       help="plant damping ratio beta (eq 92); default the case file's")
         p.add_argument("--duration", type=float, default=None, help="plant time per run (s)")
         p.add_argument("--jobs", type=int, default=1, help="local worker processes")
         p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
@@ -86,7 +88,8 @@ def cmd_jitter_map(args) -> int:
         distribution=args.distribution, base=args.latency_base, probability=args.probability,
         latencies=latencies, samples=args.samples, quantum=args.delay_quantum,
         duration=args.duration,
-        variant=args.variant, initial=args.initial, mean_square=args.mean_square)
+        variant=args.variant, initial=args.initial, mean_square=args.mean_square,
+        damping=getattr(args, "damping", None))
     if min(config.dts) <= 0:
         raise ValueError("--dt-range: sample periods must be positive")
     progress = ProgressBar(sys.stderr)

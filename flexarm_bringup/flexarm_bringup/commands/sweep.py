@@ -25,6 +25,9 @@ def register(subparsers) -> None:
                         "zoh, realtime flexarm run's default)")
     p.add_argument("--variant", default=None, help="observer loop variant (default: the case's)")
     p.add_argument("--initial", choices=("deflected", "undeformed"), default=None)
+    p.add_argument("--damping", type=float, default=None, metavar="BETA",
+                   help="plant damping ratio beta (eq 92); default the case file's (0.002); "
+                        "the paper's figures are at 0")
     p.add_argument("--duration", type=float, default=None,
                    help="plant time per run (s); default 30 (Figs 10/11: 40)")
     p.add_argument("--repeats", type=int, default=1, help="runs per point")
@@ -78,7 +81,7 @@ def cmd_sweep(args) -> int:
         tolerance=args.tolerance, bisect=not args.no_bisect, windows=not args.no_windows,
         record=args.record, out=args.out, extra_params=list(args.param),
         domain_ids=parse_domain_ids(args.domain_ids) if args.domain_ids else [],
-        link=link, netns=bool(args.netns), priority=args.priority)
+        link=link, netns=bool(args.netns), priority=args.priority, damping=args.damping)
     check_netns(config.netns)  # before any point runs
     if args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
