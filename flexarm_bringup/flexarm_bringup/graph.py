@@ -69,6 +69,11 @@ class RunResult:
     link: dict[str, Any] | None = None
 
 
+#: After the run: the runner's Monitor takes what is still in flight until nothing new has
+#: come for DRAIN_QUIET_S (s), at most DRAIN_MAX_S.
+DRAIN_QUIET_S, DRAIN_MAX_S = 0.3, 3.0
+
+
 def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: str | None = None,
               wall_timeout: float | None = None, startup_timeout: float = 60.0,
               progress: Callable[[dict], None] | None = None,
@@ -266,10 +271,17 @@ def _run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: s
                 progress(progress_info(monitor, now - t_run, config, target, start_stamp))
             if not done:
                 check()
-        # drain what is still in flight
-        drain_until = time.monotonic() + 0.3
-        while time.monotonic() < drain_until:
+        # drain what is still in flight (and what the readers hold: a starved runner may be
+        # behind), until nothing new has come for DRAIN_QUIET_S, at most DRAIN_MAX_S
+        drain_end = time.monotonic() + DRAIN_MAX_S
+        seen, quiet_since = -1, time.monotonic()
+        while time.monotonic() < drain_end:
             executor.spin_until_future_complete(never, timeout_sec=0.05)
+            count = len(monitor.raw_states) + len(monitor.raw_commands)
+            if count != seen:
+                seen, quiet_since = count, time.monotonic()
+            elif time.monotonic() - quiet_since >= DRAIN_QUIET_S:
+                break
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop, then summarise
         interrupted = True
         fault = "interrupted"

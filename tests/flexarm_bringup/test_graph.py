@@ -166,15 +166,26 @@ def test_lockstep_run_equals_simulate(spawn, ros_env, tmp_path):
     assert run["nodes"]["plant"]["status"] == "hold"
     # the recorder ran as one more process and got every sample
     assert (bag / "metadata.yaml").is_file()
+    # every sequence is in the bag, once or more: a lockstep measurement that the observer was
+    # slow to answer (a stall beyond the plant's command_timeout) is re-sent, and so is its
+    # answer, which the recorder records again
+    from rosbags.highlevel import AnyReader
+
+    sequences: dict[str, list[int]] = {}
+    with AnyReader([bag]) as reader:
+        for connection, _stamp, raw in reader.messages():
+            if connection.topic in ("/tip_measurement", "/joint_command"):
+                msg = reader.deserialize(raw, connection.msgtype)
+                sequences.setdefault(connection.topic, []).append(int(msg.sequence))
     recorder = run["nodes"]["recorder"]
-    assert recorder["topics"]["/joint_command"]["recorded"] == run["samples"]
-    assert recorder["topics"]["/tip_measurement"]["missing_in_range"] == 0
-    # loss accounting: published (the nodes' counts) against recorded, per topic
-    messages = run["messages"]
+    messages = run["messages"]  # loss accounting: published (the nodes' counts) and recorded
     for topic in ("/tip_measurement", "/joint_command"):
-        assert messages[topic]["published"] == messages[topic]["recorded"] > 0
+        got = sequences[topic]
+        assert sorted(set(got)) == list(range(messages[topic]["published"])), topic
+        assert recorder["topics"][topic]["recorded"] == messages[topic]["recorded"] == len(got)
         assert messages[topic]["lost"] == 0
     assert messages["/joint_command"]["published"] == run["nodes"]["observer"]["samples"]
+    assert len(set(sequences["/joint_command"])) == run["samples"]
 
 
 @pytest.mark.integration
