@@ -12,6 +12,8 @@ import importlib
 import os
 import sys
 
+from flexarm_plant.dds_profile import default_dds_environment
+
 COMMAND_MODULES = (
     "flexarm_bringup.commands.physics",  # cases, equilibrium, modes, bench
     "flexarm_bringup.commands.simulate",  # simulate, stability
@@ -45,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    # LOCALHOST when unset, then the loopback profile; the runner's children inherit both
+    default_dds_environment()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -20,6 +20,8 @@ import sys
 import time
 from pathlib import Path
 
+from flexarm_plant.dds_profile import default_dds_environment
+
 from .recording import (
     DEFAULT_DEPTH,
     MIRROR_TOPICS,
@@ -158,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     # (received and acknowledged, not yet taken) is still written before the bag closes.
     from flexarm_plant.ros_support import StopRequest
 
+    default_dds_environment()  # LOCALHOST when unset, then the loopback profile
     stop = StopRequest().install()
     rclpy.init(args=full_argv, signal_handler_options=SignalHandlerOptions.NO)
     node = None

@@ -2,7 +2,8 @@
 
 QoS profiles of the control and state topics, parameter declaration with descriptors, the
 spin loop with SCHED_FIFO while spinning, and the ``main`` of a node executable
-(:func:`run_node`), which defaults the discovery range to LOCALHOST when it is unset.
+(:func:`run_node`), which defaults the discovery range to LOCALHOST when it is unset and then
+confines Fast DDS to loopback (:func:`flexarm_plant.dds_profile.default_dds_environment`).
 """
 
 from __future__ import annotations
@@ -28,13 +29,11 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
+from .dds_profile import DEFAULT_DISCOVERY_RANGE as DEFAULT_DISCOVERY_RANGE
+from .dds_profile import default_dds_environment as default_dds_environment
 from .parameters import ARM_SCHEMA, PLANT_ARM_SCHEMA
 from .parameters import TIMING_MODES as TIMING_MODES
 from .schema import ParameterSpec, Schema
-
-#: The discovery range every flexarm executable uses when the environment does not set one:
-#: rcl's own default (SUBNET) multicasts out of the machine's interface.
-DEFAULT_DISCOVERY_RANGE = "LOCALHOST"
 
 
 def default_discovery_range(env: MutableMapping[str, str] | None = None) -> str:
@@ -326,7 +325,7 @@ def run_node(factory, name: str, args: list[str] | None = None) -> int:
     so a recorder still gets every sample. Start-up errors are printed as ``NAME: error: ...``
     (exit status 1); the report line is printed on every exit of a node that was built.
     """
-    default_discovery_range()
+    default_dds_environment()  # LOCALHOST when unset, then the loopback profile (dds_profile)
     stop = StopRequest().install()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
