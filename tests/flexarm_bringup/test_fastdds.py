@@ -5,6 +5,7 @@ from __future__ import annotations
 import ipaddress
 import time
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import pytest
 
@@ -87,3 +88,73 @@ def test_confined_nodes_talk_and_bind_only_loopback(spawn, ros_env, tmp_path):
     for sub in subs:
         received = int(sub.output().split("received")[-1].split()[0])
         assert received >= 50, sub.output()  # 100 published in 5 s at 20 Hz
+
+
+def test_default_environment_confines_only_when_nothing_of_the_users_is_set(tmp_path,
+                                                                            monkeypatch):
+    from flexarm_plant.dds_profile import default_dds_environment, is_confined
+
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    env: dict[str, str] = {}
+    assert default_dds_environment(env) == "SYSTEM_DEFAULT"  # unset: LOCALHOST, then confined
+    assert is_confined(env)
+    profile = env["FASTDDS_DEFAULT_PROFILES_FILE"]
+    assert ET.parse(profile).find(".//d:interfaceWhiteList/d:address", NS).text == "127.0.0.1"
+    assert Path(profile).read_text() == loopback_profile_xml()
+    # a child whose runner reset the range to LOCALHOST but kept our profile: confined again
+    inherited = dict(env, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    assert default_dds_environment(inherited) == "SYSTEM_DEFAULT"
+    assert inherited["FASTDDS_DEFAULT_PROFILES_FILE"] == profile
+    # already confined: unchanged
+    again = dict(env)
+    default_dds_environment(again)
+    assert again == env
+    # the user's own settings are kept as they are
+    for extra in ({"FLEXARM_LOOPBACK_PROFILE": "0"},
+                  {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"},
+                  {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT"},
+                  {"FASTDDS_DEFAULT_PROFILES_FILE": str(tmp_path / "mine.xml")},
+                  {"FASTDDS_BUILTIN_TRANSPORTS": "SHM"},
+                  {"ROS_STATIC_PEERS": "127.0.0.1"},
+                  {"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}):
+        user = dict(extra)
+        before = dict(user)
+        default_dds_environment(user)
+        before.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        assert user == before, extra
+        assert not is_confined(user)
+
+
+def _executable(package: str, name: str) -> str:
+    from conftest import INSTALL_DIR
+
+    path = INSTALL_DIR / package / "lib" / package / name
+    if not path.exists():
+        pytest.skip(f"{path} not built (make setup)")
+    return str(path)
+
+
+@pytest.mark.integration
+def test_plant_and_observer_started_as_ros2_run_does_bind_only_loopback(spawn, ros_env):
+    """The installed executables with nothing but ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (as
+    ``ros2 run`` starts them, the case's defaults): every UDP socket on 127.0.0.1, none on
+    0.0.0.0 or the host's interface. The same plant with the opt-out, for the record."""
+    assert "FASTDDS_DEFAULT_PROFILES_FILE" not in ros_env or "loopback" in ros_env[
+        "FASTDDS_DEFAULT_PROFILES_FILE"]
+    plant = spawn([_executable("flexarm_plant", "plant")], python=False, name="plant")
+    observer = spawn([_executable("flexarm_observer", "observer")], python=False,
+                     name="observer")
+    plain = spawn([_executable("flexarm_plant", "plant"), "--ros-args", "-r",
+                   "__node:=plain_plant"], env=dict(ros_env, FLEXARM_LOOPBACK_PROFILE="0"),
+                  python=False, name="plain")
+    time.sleep(4.0)
+    sockets = {}
+    for name, child in (("plant", plant), ("observer", observer), ("plain", plain)):
+        assert child.poll() is None, child.output()
+        sockets[name] = bound_udp_sockets(child.pid)
+    print(f"\nUDP sockets: {sockets}")
+    for name in ("plant", "observer"):
+        # discovery and user traffic at least (metatraffic unicast, default unicast, sender)
+        assert len(sockets[name]) >= 2, (name, sockets[name])
+        bad = [s for s in sockets[name] if not ipaddress.ip_address(s[0]).is_loopback]
+        assert not bad, f"{name} binds outside loopback: {bad}"
