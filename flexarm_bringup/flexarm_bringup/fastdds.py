@@ -118,3 +118,61 @@ def bound_udp_sockets(pid: int) -> list[tuple[str, int]]:
                 inodes.add(int(target[8:-1]))
     table = _udp_table()
     return sorted(table[i] for i in inodes if i in table)
+
+
+# -- who holds a domain's participant ports ----------------------------------------------------
+def participant_ports(domain_id: int, participants: int = DEFAULT_MAX_PARTICIPANTS
+                      ) -> dict[int, tuple[int, str]]:
+    """{UDP port: (participant id, "metatraffic" | "user")} of the RTPS well-known unicast ports.
+
+    RTPS 2.2 §9.6.1.1 with the default constants: PB = 7400, DG = 250, PG = 2, d1 = 10, d3 = 11;
+    metatraffic unicast port = PB + DG·domain + d1 + PG·id, user unicast = ... + d3 + PG·id.
+    Fast DDS and Cyclone DDS (``ParticipantIndex auto``) both take these ports by id.
+    """
+    base = 7400 + 250 * int(domain_id)
+    ports: dict[int, tuple[int, str]] = {}
+    for pid in range(int(participants)):
+        ports[base + 10 + 2 * pid] = (pid, "metatraffic")
+        ports[base + 11 + 2 * pid] = (pid, "user")
+    return ports
+
+
+def domain_port_holders(domain_id: int) -> list[dict[str, object]]:
+    """Every UDP socket on a participant port of ``domain_id`` in this network namespace.
+
+    Each entry: ``port``, ``participant_id``, ``kind``, ``address``, ``pids`` (processes holding
+    the socket; empty when not ours to see), ``comm`` (their names). Two entries on one port are
+    a port clash (sockets sharing a port split its datagrams); a process that is no flexarm
+    node on a low id is a foreign participant (e.g. Cyclone DDS with ``ParticipantIndex auto``).
+    """
+    ports = participant_ports(domain_id)
+    table = {inode: local for inode, local in _udp_table().items() if local[1] in ports}
+    owners: dict[int, set[int]] = {}
+    if table:
+        for entry in Path("/proc").iterdir():
+            if not entry.name.isdigit():
+                continue
+            try:
+                fds = list((entry / "fd").iterdir())
+            except OSError:
+                continue
+            for fd in fds:
+                try:
+                    target = os.readlink(fd)
+                except OSError:
+                    continue
+                if target.startswith("socket:[") and int(target[8:-1]) in table:
+                    owners.setdefault(int(target[8:-1]), set()).add(int(entry.name))
+    out = []
+    for inode, (address, port) in sorted(table.items(), key=lambda item: item[1][1]):
+        pids = sorted(owners.get(inode, ()))
+        comm = []
+        for pid in pids:
+            try:
+                comm.append(Path(f"/proc/{pid}/comm").read_text().strip())
+            except OSError:
+                comm.append("?")
+        participant, kind = ports[port]
+        out.append({"port": port, "participant_id": participant, "kind": kind,
+                    "address": address, "pids": pids, "comm": comm})
+    return out

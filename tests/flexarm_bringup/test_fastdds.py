@@ -158,3 +158,22 @@ def test_plant_and_observer_started_as_ros2_run_does_bind_only_loopback(spawn, r
         assert len(sockets[name]) >= 2, (name, sockets[name])
         bad = [s for s in sockets[name] if not ipaddress.ip_address(s[0]).is_loopback]
         assert not bad, f"{name} binds outside loopback: {bad}"
+
+
+def test_domain_port_holders_finds_a_socket_on_a_participant_port():
+    import os
+    import socket
+
+    from flexarm_bringup.fastdds import domain_port_holders, participant_ports
+
+    domain = 231  # not used by the tests' domains (1..101)
+    ports = participant_ports(domain, participants=2)
+    assert ports == {65160: (0, "metatraffic"), 65161: (0, "user"),
+                     65162: (1, "metatraffic"), 65163: (1, "user")}
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 7400 + 250 * domain + 12))
+        held = domain_port_holders(domain)
+    mine = [h for h in held if os.getpid() in h["pids"]]
+    assert mine == [{"port": 65162, "participant_id": 1, "kind": "metatraffic",
+                     "address": "127.0.0.1", "pids": [os.getpid()], "comm": mine[0]["comm"]}]
+    assert not [h for h in domain_port_holders(domain) if os.getpid() in h["pids"]]
