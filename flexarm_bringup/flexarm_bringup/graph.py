@@ -91,6 +91,11 @@ def run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: st
                   startup_timeout=startup_timeout, progress=progress, on_domain=on_domain,
                   keep_monitor=keep_monitor, keep_logs=keep_logs)
     if not config.netns:
+        # this process's Monitor is confined to loopback like the nodes (and the nodes get the
+        # same profile through the environment), also when run_graph is used as a library
+        from flexarm_plant.dds_profile import default_dds_environment
+
+        default_dds_environment()
         result = _run_graph(config, **kwargs)
         result.link = measured_link(config, result.reports, None)
         return result
@@ -204,7 +209,7 @@ def _run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: s
         wall_timeout = (120.0 + 20.0 * config.duration if config.mode == "lockstep"
                         else 60.0 + 2.0 * config.duration)
 
-    # this process joins the same domain (its own context; nothing global is touched)
+    # this process joins the same domain (its own context)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", env["ROS_AUTOMATIC_DISCOVERY_RANGE"])
     context = Context()
     rclpy.init(context=context, domain_id=domain)  # no signal handlers: Ctrl-C stops us
