@@ -315,8 +315,9 @@ class GraphConfig:
         The observer samples the measurements stamped on its grid ``t_0 + k dt``; with the
         plant's default 1 kHz grid a period that is not a whole number of milliseconds never
         lands on a stamp (every sample would be off the grid). Unless the plant's rate or step
-        is given, the grid becomes ``dt / n``, ``n`` the smallest whole number of steps of at
-        most 1 ms that divides ``dt`` in ns (measurements on every step), and the actuation
+        is given, the grid becomes ``dt / n``, ``n`` the smallest whole number of steps of
+        0.25-1 ms that divides ``dt`` in ns (measurements on every step; none: the default
+        grid stays, and the observer counts its samples off the grid), and the actuation
         delay is rounded up to whole steps, for plant and observer alike, so that the observer
         models the delay the plant applies.
         """
@@ -330,7 +331,9 @@ class GraphConfig:
         # the fewest steps of at most 1 ms that divide dt exactly in ns (plant stamps and the
         # observer's grid both count whole ns: a remainder would drift off the grid)
         first = max(1, -(-dt_ns // default_ns))
-        n = next((k for k in range(first, 20 * first + 1) if dt_ns % k == 0), first)
+        n = next((k for k in range(first, 4 * first + 1) if dt_ns % k == 0), None)
+        if n is None:  # no step of 0.25-1 ms divides it: the default grid (samples off it)
+            return
         step = dt_ns / n * 1e-9
         plant["integration_step"] = step
         plant["measurement_rate_hz"] = 1.0 / step

@@ -76,6 +76,9 @@ def test_a_realtime_period_off_the_millisecond_grid_gets_a_plant_grid_of_its_own
     assert given["plant"]["measurement_rate_hz"] == 2000.0
     assert "integration_step" not in given["plant"]
     assert given["plant"]["actuation_delay"] == 0.012
+    # 1,000,003 ns is prime: no step of 0.25-1 ms divides it, so the default grid stays
+    prime = GraphConfig(case="fig8", sample_period=1.000003e-3).node_overrides()["plant"]
+    assert "integration_step" not in prime and prime["actuation_delay"] == 0.012
     lockstep = GraphConfig(case="fig8", mode="lockstep", sample_period=0.01228).node_overrides()
     assert "integration_step" not in lockstep["plant"]
 
