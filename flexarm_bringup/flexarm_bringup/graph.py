@@ -309,6 +309,8 @@ def _run_graph(config: GraphConfig, *, domain_id: int | None = None, work_dir: s
             if monitor.first_running_wall is not None else 0.0)
     trajectory = run_trajectory(config, monitor, wall, reports)
     summary = run_summary(config, trajectory, reports)
+    # commands of another session on the domain: not the run's, left out of its figures
+    summary["foreign_commands_seen"] = int(getattr(monitor, "foreign_commands", 0))
     if reports.get("recorder"):
         summary["messages"] = loss_accounting(reports)
     reports["domain_id"] = domain

@@ -83,6 +83,7 @@ class Monitor:
         self.commands: list[tuple] = []
         self._last: tuple[int, Any] = (-1, None)
         self.first_running_wall: float | None = None
+        self.foreign_commands = 0  # received commands of another session (finalize)
         self.last_state_wall = 0.0
         command_qos = QoSProfile(depth=1000, reliability=(
             ReliabilityPolicy.RELIABLE if mode == "lockstep" else ReliabilityPolicy.BEST_EFFORT))
@@ -130,6 +131,7 @@ class Monitor:
 
         running = self.PlantState.STATUS_RUNNING
         states = []
+        running_sessions: set[int] = set()
         for data, received in zip(self.raw_states, self.state_times):
             msg = deserialize_message(data, self.PlantState)
             s, r, p = msg.header.stamp, msg.command_received, msg.tip_position
@@ -137,13 +139,22 @@ class Monitor:
                            msg.theta, msg.phi, msg.theta_dot, msg.phi_dot, msg.theta_tip,
                            msg.phi_tip, p.x, p.y, p.z, msg.command_sequence,
                            r.sec * 1_000_000_000 + r.nanosec))
-            if self.first_running_wall is None and msg.status == running:
-                self.first_running_wall = received
+            if msg.status == running:
+                running_sessions.add(msg.session)
+                if self.first_running_wall is None:
+                    self.first_running_wall = received
         if self.state_times:
             self.last_state_wall = self.state_times[-1]
+        # the run's commander: the session of the plant's RUNNING states (another sender's
+        # commands, which the plant dropped, are not the run's)
+        sessions = running_sessions
         commands = []
+        self.foreign_commands = 0
         for data in self.raw_commands:
             msg = deserialize_message(data, self.JointCommand)
+            if sessions and msg.session not in sessions:
+                self.foreign_commands += 1
+                continue
             s, m = msg.header.stamp, msg.measurement_stamp
             commands.append((msg.sequence, s.sec * 1_000_000_000 + s.nanosec,
                              msg.measurement_sequence, m.sec * 1_000_000_000 + m.nanosec,

@@ -72,3 +72,25 @@ def test_nothing_received_gives_a_well_formed_summary():
     summary = run_summary(config, run_trajectory(config, _monitor([], []), 0.0, {}), {})
     assert summary["converged"] is False and summary["final_state"] is None
     assert summary["samples"] == 0
+
+
+def test_commands_of_another_session_are_not_the_runs():
+    from rclpy.serialization import serialize_message
+
+    from flexarm_bringup.monitor import Monitor
+    from flexarm_interfaces.msg import JointCommand, PlantState
+
+    def state(seq, session, status=PlantState.STATUS_RUNNING):
+        return serialize_message(PlantState(sequence=seq, session=session, status=status))
+
+    def command(seq, session):
+        return serialize_message(JointCommand(sequence=seq, session=session))
+
+    fake = types.SimpleNamespace(
+        PlantState=PlantState, JointCommand=JointCommand, first_running_wall=None,
+        raw_states=[state(0, 7, PlantState.STATUS_WAITING), state(1, 7), state(2, 7)],
+        state_times=[0.0, 0.1, 0.2],
+        raw_commands=[command(0, 7), command(0, 99), command(1, 7), command(5, 99)])
+    Monitor.finalize(fake)
+    assert [c[0] for c in fake.commands] == [0, 1] and fake.foreign_commands == 2
+    assert fake.first_running_wall == 0.1
