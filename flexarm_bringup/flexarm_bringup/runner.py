@@ -297,6 +297,8 @@ class GraphConfig:
         subscribers = int(self.min_state_subscribers) + (1 if self.record else 0)
         if subscribers:
             plant["min_state_subscribers"] = subscribers
+        if self.record:  # the recorder has the run from its first measurement on
+            plant["min_tip_subscribers"] = 2  # the observer (or the relay) and the recorder
         if self.start_on_request:
             plant["start_on_request"] = True
         if self.mode == "realtime" and self.actuation_delay is not None:

@@ -46,7 +46,8 @@ def test_overrides_match_what_the_nodes_get():
                          min_state_subscribers=1, record="/tmp/x")
     sections = config.overrides()
     assert sections["/**/plant"]["ros__parameters"] == {
-        "timing_mode": "lockstep", "stop_time": 2.5, "min_state_subscribers": 2}
+        "timing_mode": "lockstep", "stop_time": 2.5, "min_state_subscribers": 2,
+        "min_tip_subscribers": 2}
     assert sections["/**/observer"]["ros__parameters"] == {
         "timing_mode": "lockstep", "use_sim_time": True, "sample_period": 0.004}
     realtime = GraphConfig(case="fig8").node_overrides()
