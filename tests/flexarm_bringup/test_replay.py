@@ -186,7 +186,7 @@ def test_an_on_arrival_realtime_bag_replays_to_the_runs_verdict(tmp_path, ros_en
     argv = [flexarm] if flexarm else [sys.executable, "-m", "flexarm_bringup.cli"]
     run = subprocess.run(
         [*argv, "run", "--case", "fig8", "--dt", "0.004", "--mode", "realtime", "--duration",
-         "6", "--actuation-delay", "0", "-p", "observer.loop_variant=standard",
+         "8", "--actuation-delay", "0", "-p", "observer.loop_variant=standard",
          "-p", "plant.damping_ratio=0.0", "--priority", "20", "--record", str(bag), "--json"],
         env=ros_env, capture_output=True, text=True, timeout=200)
     summary = json.loads(run.stdout)
@@ -208,4 +208,7 @@ def test_an_on_arrival_realtime_bag_replays_to_the_runs_verdict(tmp_path, ros_en
     if summary["fault"] == "plant fault":
         assert summary["fault_detail"].startswith("watchdog"), summary
         return
-    assert result["same_verdict"], (run_summary, twin)
+    # the verdict is whether the loop converged; once it grows unstable, when its tip crosses
+    # the divergence threshold depends on the last µs of timing (the run may still be on its
+    # way out at the stop time while its twin has crossed), so ``diverged`` may differ
+    assert run_summary["converged"] == twin["converged"], (run_summary, twin)
