@@ -138,14 +138,21 @@ def replay_inputs(series, events: list[dict[str, Any]], case: str | None = None,
     missed = sorted(set(range(1, last_k + 1)) - set(computed))
     times: dict[int, float] = {}
     dropped: list[int] = []
+    explicitly_dropped: set[int] = set()
     if events:
         source = "actuation"
         for event in events:
             k = index(event["measurement_stamp_ns"])
             if event["outcome"] == OUTCOME_DROPPED:
+                explicitly_dropped.add(k)
                 continue
             times[k] = (event["stamp_ns"] - t0) * 1e-9
-    else:
+    # commands without an event (the recorder's actuation reader matched after they acted, or
+    # no actuation topic at all): the measurement stamp plus the actuation delay, or their
+    # arrival at the plant when that was later
+    unreported = [k for k in k_of_command.values()
+                  if k not in times and k not in explicitly_dropped]
+    if unreported:
         if actuation_delay is None:
             if mode == "lockstep":
                 actuation_delay = 0.0
@@ -156,7 +163,9 @@ def replay_inputs(series, events: list[dict[str, Any]], case: str | None = None,
                     raise BagError(f"{series.path}: no actuation topic and no recorded "
                                    "actuation_delay: give --actuation-delay")
                 actuation_delay = float(value)
-        source = f"measurement stamp + {actuation_delay:g} s"
+        fallback = f"measurement stamp + {actuation_delay:g} s"
+        source = (fallback if not events
+                  else f"actuation ({len(unreported)} commands without an event: {fallback})")
         received: dict[int, int] = {}
         p = series.plant
         if p and p["sequence"].size:
@@ -164,6 +173,8 @@ def replay_inputs(series, events: list[dict[str, Any]], case: str | None = None,
                 if int(r) > 0:
                     received.setdefault(int(s), int(r))
         for s, k in k_of_command.items():
+            if k in times or k in explicitly_dropped:
+                continue
             due = k * dt + actuation_delay
             if s in received:
                 due = max(due, (received[s] - t0) * 1e-9)
@@ -232,7 +243,12 @@ def replay(path, case: str | None = None, actuation_delay: float | None = None,
     run = summarize(series, inputs.case)
     from .cases import load_case
 
-    twin = simulate(load_case(inputs.case)[0], params, sample_period=inputs.sample_period,
+    # the plant the run had: the case with the run's own plant parameters (damping, start)
+    damping = inputs.plant_overrides.get("damping_ratio")
+    if initial is None:
+        initial = inputs.plant_overrides.get("initial_deflection")
+    arm_case = load_case(inputs.case, damping=None if damping is None else float(damping))[0]
+    twin = simulate(arm_case, params, sample_period=inputs.sample_period,
                     duration=inputs.duration, initial=initial, unified=False,
                     actuation=Replayed(inputs.times), missed_samples=inputs.missed)
     difference = tip_angle_difference_deg(series, twin)

@@ -32,6 +32,13 @@ def flexarm_argv() -> list[str]:
     return [path] if path else [sys.executable, "-m", "flexarm_bringup.cli"]
 
 
+def fast_dds_defaults(env):
+    """``env`` without the loopback profile (Fast DDS's own transports, LOCALHOST)."""
+    out = {k: v for k, v in env.items() if k != "FASTDDS_DEFAULT_PROFILES_FILE"}
+    out.update(FLEXARM_LOOPBACK_PROFILE="0", ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    return out
+
+
 def read_json(path: Path):
     try:
         return json.loads(path.read_text())
@@ -62,7 +69,9 @@ def test_cyclone_participant_receives_every_tip_measurement(spawn, ros_env, tmp_
     run = subprocess.run(
         [*flexarm_argv(), "run", "--case", "fig8", "--dt", str(dt), "--mode", "lockstep",
          "--duration", str(duration), "--work-dir", str(tmp_path / "work"), "--json"],
-        env=ros_env, capture_output=True, text=True, timeout=240)
+        # Fast DDS's own transports: with the loopback-only profile a Cyclone reader lost 35 %
+        # of the samples mid-stream in 1 of 2 fresh-clone runs (docs/network.md: open)
+        env=fast_dds_defaults(ros_env), capture_output=True, text=True, timeout=240)
     assert run.returncode == 0, run.stderr[-3000:]
     result = json.loads(run.stdout)
     assert peer.stop() == 0, peer.output()

@@ -47,7 +47,7 @@ def _header(ns: int):
 
 
 def write_bag(path: Path, result, delay: float, missed=(), dropped=(), actuation=True,
-              overrides=None, mode="realtime"):
+              overrides=None, mode="realtime", first_event=0):
     """A bag of ``result`` as the plant and observer would have published it."""
     writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
     connections = {}
@@ -92,7 +92,7 @@ def write_bag(path: Path, result, delay: float, missed=(), dropped=(), actuation
             measurement_stamp=_stamp(ns), theta_acceleration=result.u[k, 0],
             phi_acceleration=result.u[k, 1], slide=0.1, mode=int(result.mode[k]),
             sample_period=DT, missed_samples=0))
-        if actuation:
+        if actuation and k >= first_event:
             outcome = 2 if k in dropped else 0
             write("/actuation", ACT, ns + delay_ns + 1000, T[ACT](
                 header=_header(ns + delay_ns), session=1, command_sequence=k,
@@ -130,6 +130,29 @@ def test_fallback_uses_the_recorded_actuation_delay(tmp_path, delayed_run):
     # the wrong delay gives a different trajectory: the comparison can tell
     wrong = replay(bag, actuation_delay=0.0)
     assert wrong["max_tip_angle_difference_deg"] > 1e-4
+
+
+def test_commands_before_the_first_recorded_event_act_by_the_recorded_delay(tmp_path,
+                                                                          delayed_run):
+    """A recorder whose actuation reader matched late: the commands before its first event
+    are not dropped but act at their stamp plus the plant's actuation delay."""
+    bag = write_bag(tmp_path / "bag", delayed_run, 0.002, first_event=100,
+                    overrides={"plant": {"actuation_delay": 0.002}})
+    out = replay(bag)
+    assert out["replayed"]["application_times"].startswith("actuation (100 commands without")
+    assert out["replayed"]["dropped_commands"] == []
+    assert out["max_tip_angle_difference_deg"] < 1e-9
+
+
+def test_the_twin_has_the_runs_own_plant_damping(tmp_path):
+    arm_case, params = load_case("fig8", damping=0.0)
+    paper = simulate(arm_case, params, sample_period=DT, duration=DURATION,
+                     actuation=FixedDelay(0.002))
+    bag = write_bag(tmp_path / "bag", paper, 0.002,
+                    overrides={"plant": {"damping_ratio": 0.0}})
+    assert replay(bag)["max_tip_angle_difference_deg"] < 1e-9
+    unmarked = write_bag(tmp_path / "unmarked", paper, 0.002)  # read as the case's 0.002
+    assert replay(unmarked)["max_tip_angle_difference_deg"] > 1e-6
 
 
 def test_lost_samples_and_dropped_commands_are_replayed(tmp_path):
@@ -197,7 +220,7 @@ def test_an_on_arrival_realtime_bag_replays_to_the_runs_verdict(tmp_path, ros_en
     assert replayed.returncode == 0, replayed.stderr[-3000:]
     result = json.loads(replayed.stdout)
     inputs = result["replayed"]
-    assert inputs["application_times"] == "actuation" and inputs["commands"] > 0
+    assert inputs["application_times"].startswith("actuation") and inputs["commands"] > 0
     assert inputs["variant"] == "standard"
     run_summary, twin = result["run"], result["twin"]
     print(f"\non arrival, 4 ms: run exit {run.returncode} ({summary['fault']}), converged "
