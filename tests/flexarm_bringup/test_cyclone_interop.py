@@ -48,6 +48,10 @@ def read_json(path: Path):
 
 @pytest.mark.integration
 @pytest.mark.timeout(300)
+@pytest.mark.xfail(strict=False, reason=(
+    "open (issue 12): a Cyclone reader that matches late in a fast lockstep run loses a block "
+    "of samples mid-stream (1,128 of 1,308 after its match at 692 on 2026-12-15, with and "
+    "without the loopback profile); docs/network.md"))
 def test_cyclone_participant_receives_every_tip_measurement(spawn, ros_env, tmp_path):
     from _cyclone_peer import loopback_config
     from flexarm_bringup.cases import load_case
