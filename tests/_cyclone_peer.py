@@ -27,14 +27,27 @@ from pathlib import Path
 
 
 def loopback_config(participant_index: str = "none", max_auto_index: int = 9,
-                    spdp_interval: str = "0.5s") -> str:
+                    spdp_interval: str = "0.5s", reorder_max_samples: int = 10000) -> str:
     """A Cyclone DDS configuration that stays on 127.0.0.1 (unicast, peer list).
 
     With ``ParticipantIndex`` none the participant listens on an ephemeral port that the Fast
     DDS participants cannot guess: they learn it from its SPDP announcements, which go to the
     well-known ports of participant indices 0..``max_auto_index`` on 127.0.0.1 every
     ``spdp_interval`` (Cyclone's default, 30 s, would leave a graph started after this
-    participant undiscovered for up to 30 s)."""
+    participant undiscovered for up to 30 s).
+
+    ``reorder_max_samples`` sets Cyclone's ``Internal/PrimaryReorderMaxSamples`` and
+    ``SecondaryReorderMaxSamples`` (default 128 each). A reliable reader that matches a writer
+    mid-stream holds what arrives until the writer's next heartbeat puts it in sync; with the
+    default, it kept the first 128 samples and dropped the rest up to that heartbeat for good
+    (a lockstep stream at about 670 samples/s, Fast DDS's 3 s heartbeat period: 4 of 9 late
+    matches lost 171-330 samples, each right after its first 128). With 10,000, 0 of 9 lost any.
+    ``0`` keeps Cyclone's defaults."""
+    internal = ""
+    if reorder_max_samples:
+        n = int(reorder_max_samples)
+        internal = (f"\n    <Internal><PrimaryReorderMaxSamples>{n}</PrimaryReorderMaxSamples>"
+                    f"<SecondaryReorderMaxSamples>{n}</SecondaryReorderMaxSamples></Internal>")
     return f"""<?xml version="1.0" encoding="UTF-8" ?>
 <CycloneDDS xmlns="https://cdds.io/config">
   <Domain id="any">
@@ -47,7 +60,7 @@ def loopback_config(participant_index: str = "none", max_auto_index: int = 9,
       <MaxAutoParticipantIndex>{max_auto_index}</MaxAutoParticipantIndex>
       <Peers><Peer address="127.0.0.1"/></Peers>
       <SPDPInterval>{spdp_interval}</SPDPInterval>
-    </Discovery>
+    </Discovery>{internal}
   </Domain>
 </CycloneDDS>
 """

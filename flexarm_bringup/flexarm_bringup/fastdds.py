@@ -27,6 +27,9 @@ from pathlib import Path
 
 # The profile builders live ROS-free in flexarm_plant (the node executables use them by default).
 from flexarm_plant.dds_profile import DEFAULT_MAX_PARTICIPANTS as DEFAULT_MAX_PARTICIPANTS
+from flexarm_plant.dds_profile import (
+    DEFAULT_RECEIVE_BUFFER_BYTES as DEFAULT_RECEIVE_BUFFER_BYTES,
+)
 from flexarm_plant.dds_profile import LEGACY_PROFILE_VARIABLE as LEGACY_PROFILE_VARIABLE
 from flexarm_plant.dds_profile import LOOPBACK as LOOPBACK
 from flexarm_plant.dds_profile import OPT_OUT_VARIABLE as OPT_OUT_VARIABLE

@@ -51,6 +51,12 @@ USER_DDS_VARIABLES = (PROFILE_VARIABLE, LEGACY_PROFILE_VARIABLE, "RMW_FASTRTPS_U
                       "FASTDDS_BUILTIN_TRANSPORTS", "ROS_STATIC_PEERS", "ROS_DISCOVERY_SERVER",
                       "FASTDDS_ENVIRONMENT_FILE")
 FASTRTPS_RMW = "rmw_fastrtps_cpp"
+#: Receive socket buffer every participant asks for (bytes; the kernel caps it at
+#: ``net.core.rmem_max``). With the system default (212,992 bytes, about 160 small datagrams on
+#: loopback), a recorder or monitor subscribed to the 1 kHz topics of a realtime run lost
+#: best-effort measurements whenever its receive thread waited some 30 ms for a core: 38 of
+#: 10,001 in a 10 s run, with 4,176 ``UdpRcvbufErrors``, on the 2-core test VM.
+DEFAULT_RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 
 
 def _address(value: str) -> str:
@@ -65,7 +71,8 @@ def _locators(addresses: Iterable[str], indent: str) -> str:
 def interface_profile_xml(addresses: Iterable[str], peers: Iterable[str] = (), *,
                           max_participants: int = DEFAULT_MAX_PARTICIPANTS,
                           profile_name: str = "flexarm_confined",
-                          allowlist: bool = True) -> str:
+                          allowlist: bool = True,
+                          receive_buffer_bytes: int = DEFAULT_RECEIVE_BUFFER_BYTES) -> str:
     """A default participant profile bound to ``addresses`` with unicast discovery to ``peers``.
 
     Parameters
@@ -81,6 +88,8 @@ def interface_profile_xml(addresses: Iterable[str], peers: Iterable[str] = (), *
         what a network namespace needs, where the veth is the only interface anyway: with the
         allowlist on the veth address, two participants in two namespaces of one host did not
         discover each other (0 messages), Fast DDS 3.2.3.
+    receive_buffer_bytes : size of every receive socket buffer the participant opens (bytes;
+        0: the system default). Linux grants at most ``net.core.rmem_max``.
     """
     own = [_address(a) for a in addresses]
     if not own:
@@ -88,6 +97,8 @@ def interface_profile_xml(addresses: Iterable[str], peers: Iterable[str] = (), *
     everyone = list(dict.fromkeys(own + [_address(p) for p in peers]))
     if not 1 <= int(max_participants) <= 120:
         raise ValueError(f"max_participants must be in 1..120, got {max_participants}")
+    if not 0 <= int(receive_buffer_bytes) <= 2**31 - 1:
+        raise ValueError(f"receive_buffer_bytes must be in 0..2**31-1, got {receive_buffer_bytes}")
     allow = ""
     if allowlist:
         allow = "\n".join(["        <interfaceWhiteList>",
@@ -102,6 +113,7 @@ def interface_profile_xml(addresses: Iterable[str], peers: Iterable[str] = (), *
         <transport_id>flexarm_udp</transport_id>
         <type>UDPv4</type>
         <maxInitialPeersRange>{int(max_participants)}</maxInitialPeersRange>
+        <receiveBufferSize>{int(receive_buffer_bytes)}</receiveBufferSize>
 {allow}      </transport_descriptor>
     </transport_descriptors>
     <participant profile_name="{escape(profile_name)}" is_default_profile="true">

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import ipaddress
+import re
+import shutil
+import subprocess
 import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -10,10 +13,12 @@ from pathlib import Path
 import pytest
 
 from flexarm_bringup.fastdds import (
+    DEFAULT_RECEIVE_BUFFER_BYTES,
     bound_udp_sockets,
     confine_to_loopback,
     interface_profile_xml,
     loopback_profile_xml,
+    participant_ports,
     profile_variables,
     write_profile,
 )
@@ -42,6 +47,18 @@ rclpy.shutdown()
 """
 
 
+def _receive_buffers(pid: int) -> dict[int, int]:
+    """{local port: receive buffer the kernel granted (bytes, ``ss``'s rb)} of ``pid``'s UDP
+    sockets."""
+    out = subprocess.run(["ss", "-uamnp"], capture_output=True, text=True, check=True).stdout
+    found = {}
+    for head, rb in re.findall(r"^(\S+\s+\d+\s+\d+\s+\S+:\d+\s.*?)\n\s*skmem:\(\S*?rb(\d+)",
+                               out, flags=re.M):
+        if f"pid={pid}," in head:
+            found[int(head.split()[3].rsplit(":", 1)[1])] = int(rb)
+    return found
+
+
 def test_profile_lists_the_addresses_and_peers(tmp_path):
     xml = interface_profile_xml(["10.231.0.1"], peers=["10.231.0.2", "10.231.0.1"],
                                 max_participants=8)
@@ -52,6 +69,11 @@ def test_profile_lists_the_addresses_and_peers(tmp_path):
     assert peers == ["10.231.0.1", "10.231.0.2"]
     assert root.find(".//d:useBuiltinTransports", NS).text == "false"
     assert root.find(".//d:maxInitialPeersRange", NS).text == "8"
+    assert root.find(".//d:receiveBufferSize", NS).text == str(DEFAULT_RECEIVE_BUFFER_BYTES)
+    assert ET.fromstring(interface_profile_xml(["127.0.0.1"], receive_buffer_bytes=0)).find(
+        ".//d:receiveBufferSize", NS).text == "0"
+    with pytest.raises(ValueError):
+        interface_profile_xml(["127.0.0.1"], receive_buffer_bytes=-1)
     participant = root.find(".//d:participant", NS)
     assert participant.get("is_default_profile") == "true"
     with pytest.raises(ValueError):
@@ -76,6 +98,7 @@ def test_confined_nodes_talk_and_bind_only_loopback(spawn, ros_env, tmp_path):
     subs = [spawn(["-c", PEER, "sub", "7"], env=env, name=f"sub{i}") for i in range(2)]
     pub = spawn(["-c", PEER, "pub", "5"], env=env, name="pub")
     confined = _sockets_while_running(pub)
+    buffers = _receive_buffers(pub.pid) if shutil.which("ss") else None
     # the same node with the discovery range alone, for the record
     plain = spawn(["-c", PEER, "sub", "4"], env=dict(ros_env), name="plain")
     unconfined = _sockets_while_running(plain)
@@ -85,6 +108,16 @@ def test_confined_nodes_talk_and_bind_only_loopback(spawn, ros_env, tmp_path):
           f"with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST only: {unconfined}")
     assert confined, "no UDP socket found for the publisher"
     assert all(ipaddress.ip_address(a).is_loopback for a, _ in confined), confined
+    if buffers is not None:
+        # the profile's receive buffer on the participant's discovery and data ports (its send
+        # sockets, on ephemeral ports, keep the default): Linux grants min(asked, rmem_max) and
+        # reports twice that (its bookkeeping overhead)
+        rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+        granted = 2 * min(DEFAULT_RECEIVE_BUFFER_BYTES, rmem_max)
+        ports = participant_ports(int(ros_env["ROS_DOMAIN_ID"]))
+        receiving = {port: rb for port, rb in buffers.items() if port in ports}
+        assert len(receiving) >= 2, (buffers, sorted(ports)[:4])
+        assert set(receiving.values()) == {granted}, (buffers, rmem_max)
     for sub in subs:
         received = int(sub.output().split("received")[-1].split()[0])
         assert received >= 50, sub.output()  # 100 published in 5 s at 20 Hz
