@@ -8,9 +8,10 @@ bag says the plant did:
   :class:`flexarm_plant.actuation.Replayed`. A bag without that topic falls back to the
   measurement stamp plus the plant's ``actuation_delay`` (0 in lockstep), or the command's
   arrival (``PlantState.command_received``) when that was later (a late command acts on arrival);
-* **which samples were lost**: a sample whose measurement no recorded command answers is a
-  missed sample of the twin's controller (``missed_samples``); a command the plant dropped is
-  computed by the twin's controller but never applied.
+* **which samples were lost**: a sample whose measurement neither a recorded command nor an
+  applied command's actuation event answers is a missed sample of the twin's controller
+  (``missed_samples``); a command the plant dropped is computed by the twin's controller but
+  never applied.
 
 Times are plant time from the plant's first running state (the bag's ``t0``); the sample ``k``
 is the measurement stamped ``t0 + k dt``. The observer's parameters are the case file's with the
@@ -128,7 +129,12 @@ def replay_inputs(series, events: list[dict[str, Any]], case: str | None = None,
 
     k_of_command = {int(s): index(m) for s, m in zip(cmd["sequence"],
                                                      cmd["measurement_stamp_ns"], strict=True)}
-    computed = sorted(set(k_of_command.values()))
+    # a sample the plant applied a command for was computed by the observer, whether or not the
+    # recorder has the command itself (a best-effort command lost on its way to the recorder);
+    # the plant drops other sessions' commands, so an applied one is this run's
+    applied = {index(e["measurement_stamp_ns"]) for e in events
+               if e["outcome"] != OUTCOME_DROPPED}
+    computed = sorted(set(k_of_command.values()) | {k for k in applied if k >= 0})
     last_k = computed[-1]
     plant_t = series.t(series.plant["stamp_ns"]) if series.plant else np.zeros(0)
     # the run's own horizon (its plant stop_time) when recorded: a run that diverged early

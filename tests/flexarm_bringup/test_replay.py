@@ -47,7 +47,7 @@ def _header(ns: int):
 
 
 def write_bag(path: Path, result, delay: float, missed=(), dropped=(), actuation=True,
-              overrides=None, mode="realtime", first_event=0):
+              overrides=None, mode="realtime", first_event=0, unrecorded=()):
     """A bag of ``result`` as the plant and observer would have published it."""
     writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
     connections = {}
@@ -87,11 +87,12 @@ def write_bag(path: Path, result, delay: float, missed=(), dropped=(), actuation
             tip_position=T["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=p[2])))
         if k not in commands:
             continue
-        write("/joint_command", CMD, ns + 300_000, T[CMD](
-            header=_header(ns + 300_000), sequence=k, session=1, measurement_sequence=k,
-            measurement_stamp=_stamp(ns), theta_acceleration=result.u[k, 0],
-            phi_acceleration=result.u[k, 1], slide=0.1, mode=int(result.mode[k]),
-            sample_period=DT, missed_samples=0))
+        if k not in unrecorded:  # (a command the recorder lost; the plant applied it)
+            write("/joint_command", CMD, ns + 300_000, T[CMD](
+                header=_header(ns + 300_000), sequence=k, session=1, measurement_sequence=k,
+                measurement_stamp=_stamp(ns), theta_acceleration=result.u[k, 0],
+                phi_acceleration=result.u[k, 1], slide=0.1, mode=int(result.mode[k]),
+                sample_period=DT, missed_samples=0))
         if actuation and k >= first_event:
             outcome = 2 if k in dropped else 0
             write("/actuation", ACT, ns + delay_ns + 1000, T[ACT](
@@ -142,6 +143,22 @@ def test_commands_before_the_first_recorded_event_act_by_the_recorded_delay(tmp_
     assert out["replayed"]["application_times"].startswith("actuation (100 commands without")
     assert out["replayed"]["dropped_commands"] == []
     assert out["max_tip_angle_difference_deg"] < 1e-9
+
+
+def test_commands_the_recorder_lost_but_the_plant_applied_are_not_missed_samples(
+        tmp_path, delayed_run):
+    """Best-effort commands lost on the way to the recorder: their actuation events (reliable,
+    from the plant) say the observer computed them, so the twin's controller must not skip
+    those samples."""
+    lost = (40, 41, 650, 1200)
+    bag = write_bag(tmp_path / "bag", delayed_run, 0.002, unrecorded=lost)
+    out = replay(bag)
+    assert out["replayed"]["missed_samples"] == []
+    assert out["max_tip_angle_difference_deg"] < 1e-9
+    # without the events they are lost samples of the twin, which then differs
+    blind = replay(bag, use_actuation=False, actuation_delay=0.002)
+    assert blind["replayed"]["missed_samples"] == list(lost)
+    assert blind["max_tip_angle_difference_deg"] > 1e-6
 
 
 def test_the_twin_has_the_runs_own_plant_damping(tmp_path):
