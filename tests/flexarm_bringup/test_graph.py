@@ -408,7 +408,8 @@ def test_sample_period_beyond_critical_diverges_and_the_plant_stops(
     clock = PlantClock(rclpy_context)
     try:
         clock.wait_until(3.0, child)
-        switched = _cli(["param", "set", "observer", "sample_period", "0.03"], ros_env)
+        switched = _cli(["param", "set", "observer", "sample_period", "0.03",
+                         "--timeout", "30"], ros_env)
         assert switched.returncode == 0, switched.stderr
     finally:
         clock.close()

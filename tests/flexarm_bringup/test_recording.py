@@ -375,6 +375,7 @@ def test_realtime_run_records_every_control_message(tmp_path, ros_env):
     """``flexarm run`` realtime at Δt = 1 ms for 60 s with --record: 0 control messages lost."""
     pytest.importorskip("flexarm_bringup.graph")
     bag, work = tmp_path / "bag", tmp_path / "work"
+    drops_before = udp_receive_buffer_errors()
     try:
         run = subprocess_run([*flexarm_argv(), "run", "--case", "fig8", "--dt", "0.001",
                               "--mode", "realtime", "--duration", f"{SOAK_S:g}", "--record",
@@ -393,8 +394,11 @@ def test_realtime_run_records_every_control_message(tmp_path, ros_env):
                  "/joint_command": nodes["observer"]["samples"]}
     report = nodes["recorder"]
     counts, sequences = count_bag(bag)
+    # (on failure: datagrams the kernel dropped meanwhile, on any socket of the machine)
+    drops = udp_receive_buffer_errors() - drops_before
     for topic, n in published.items():
-        assert report["topics"][topic]["recorded"] == n, (topic, report["topics"][topic], n)
+        assert report["topics"][topic]["recorded"] == n, (topic, report["topics"][topic], n,
+                                                          f"UdpRcvbufErrors +{drops}")
         assert sorted(sequences[topic]) == list(range(n)), topic
         assert counts[topic] == n
     plant_time = nodes["plant"]["plant_time_s"]
@@ -409,6 +413,13 @@ def test_realtime_run_records_every_control_message(tmp_path, ros_env):
     print(f"\nrealtime 1 ms: plant time {plant_time:.3f} s, diverged {result['diverged']}, "
           f"published {published}, recorder cpu {report['cpu_s']:.2f} s in "
           f"{report['duration_s']:.1f} s")
+
+
+def udp_receive_buffer_errors() -> int:
+    """The kernel's count of UDP datagrams dropped for a full receive buffer (all sockets)."""
+    lines = Path("/proc/net/snmp").read_text().splitlines()
+    names, values = (line.split() for line in lines if line.startswith("Udp:"))
+    return int(dict(zip(names, values, strict=True)).get("RcvbufErrors", 0))
 
 
 def subprocess_run(argv, env, timeout):
