@@ -403,14 +403,19 @@ def test_realtime_converges_like_its_offline_twin(spawn, ros_env, tmp_path):
 @pytest.mark.timeout(300)
 def test_sample_period_beyond_critical_diverges_and_the_plant_stops(
         spawn, ros_env, rclpy_context, tmp_path):
-    """4 ms, then at t = 3 s `flexarm param set observer sample_period 0.03` (offline: diverges)."""
-    child = _realtime_fig8(spawn, tmp_path, duration=12.0)
+    """4 ms, then at t = 3 s `flexarm param set observer sample_period 0.03` from a second
+    process (offline: diverges). The change lands when the client has discovered the observer
+    (1.5-3 s here, more under load); the run is long enough for the divergence after it."""
+    duration = 20.0
+    child = _realtime_fig8(spawn, tmp_path, duration=duration)
     clock = PlantClock(rclpy_context)
     try:
         clock.wait_until(3.0, child)
         switched = _cli(["param", "set", "observer", "sample_period", "0.03",
                          "--timeout", "30"], ros_env)
         assert switched.returncode == 0, switched.stderr
+        clock.wait_until(clock.t + 0.1, child)  # the plant time by which the change had landed
+        changed_by = clock.t - 0.1
     finally:
         clock.close()
     code = child.wait(timeout=120)
@@ -421,8 +426,9 @@ def test_sample_period_beyond_critical_diverges_and_the_plant_stops(
     assert code == 3, child.output()  # exit code of a diverged run
     assert run["diverged"] and not run["converged"] and run["fault"] == "diverged"
     plant = run["nodes"]["plant"]
-    assert plant["status"] == "diverged" and plant["divergence"]["time_s"] > 3.0
-    assert plant["divergence"]["time_s"] < 11.0  # it stopped before the end
+    diverged_at = plant["divergence"]["time_s"]
+    print(f"\nΔt = 0.03 s in place by t = {changed_by:.2f} s; diverged at t = {diverged_at:.2f} s")
+    assert plant["status"] == "diverged" and 3.0 < diverged_at < duration - 0.5  # stopped early
     assert run["nodes"]["observer"]["sample_period_changes"] == 1
 
 
