@@ -57,10 +57,6 @@ FASTRTPS_RMW = "rmw_fastrtps_cpp"
 #: best-effort measurements whenever its receive thread waited some 30 ms for a core: 38 of
 #: 10,001 in a 10 s run, with 4,176 ``UdpRcvbufErrors``, on the 2-core test VM.
 DEFAULT_RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
-#: Period of every participant's discovery announcements (s; Fast DDS's default is 3). With
-#: unicast discovery a newcomer learns of the others from their next announcement: a
-#: ``flexarm param get`` during a run took 1.5-2.9 s (12 calls) with 1 s, 1.6-4.2 s with 3 s.
-DEFAULT_ANNOUNCEMENT_PERIOD_S = 1
 
 
 def _address(value: str) -> str:
@@ -76,8 +72,7 @@ def interface_profile_xml(addresses: Iterable[str], peers: Iterable[str] = (), *
                           max_participants: int = DEFAULT_MAX_PARTICIPANTS,
                           profile_name: str = "flexarm_confined",
                           allowlist: bool = True,
-                          receive_buffer_bytes: int = DEFAULT_RECEIVE_BUFFER_BYTES,
-                          announcement_period_s: int = DEFAULT_ANNOUNCEMENT_PERIOD_S) -> str:
+                          receive_buffer_bytes: int = DEFAULT_RECEIVE_BUFFER_BYTES) -> str:
     """A default participant profile bound to ``addresses`` with unicast discovery to ``peers``.
 
     Parameters
@@ -95,7 +90,6 @@ def interface_profile_xml(addresses: Iterable[str], peers: Iterable[str] = (), *
         discover each other (0 messages), Fast DDS 3.2.3.
     receive_buffer_bytes : size of every receive socket buffer the participant opens (bytes;
         0: the system default). Linux grants at most ``net.core.rmem_max``.
-    announcement_period_s : period of the participant's discovery announcements (s, whole).
     """
     own = [_address(a) for a in addresses]
     if not own:
@@ -103,8 +97,6 @@ def interface_profile_xml(addresses: Iterable[str], peers: Iterable[str] = (), *
     everyone = list(dict.fromkeys(own + [_address(p) for p in peers]))
     if not 1 <= int(max_participants) <= 120:
         raise ValueError(f"max_participants must be in 1..120, got {max_participants}")
-    if not 1 <= int(announcement_period_s) <= 3600:
-        raise ValueError(f"announcement_period_s must be in 1..3600, got {announcement_period_s}")
     if not 0 <= int(receive_buffer_bytes) <= 2**31 - 1:
         raise ValueError(f"receive_buffer_bytes must be in 0..2**31-1, got {receive_buffer_bytes}")
     allow = ""
@@ -131,9 +123,6 @@ def interface_profile_xml(addresses: Iterable[str], peers: Iterable[str] = (), *
         </userTransports>
         <useBuiltinTransports>false</useBuiltinTransports>
         <builtin>
-          <discovery_config>
-            <leaseAnnouncement><sec>{int(announcement_period_s)}</sec></leaseAnnouncement>
-          </discovery_config>
           <avoid_builtin_multicast>true</avoid_builtin_multicast>
           <initialPeersList>
 {_locators(everyone, "            ")}

@@ -70,7 +70,6 @@ def test_profile_lists_the_addresses_and_peers(tmp_path):
     assert root.find(".//d:useBuiltinTransports", NS).text == "false"
     assert root.find(".//d:maxInitialPeersRange", NS).text == "8"
     assert root.find(".//d:receiveBufferSize", NS).text == str(DEFAULT_RECEIVE_BUFFER_BYTES)
-    assert root.find(".//d:leaseAnnouncement/d:sec", NS).text == "1"
     assert ET.fromstring(interface_profile_xml(["127.0.0.1"], receive_buffer_bytes=0)).find(
         ".//d:receiveBufferSize", NS).text == "0"
     with pytest.raises(ValueError):
