@@ -552,19 +552,23 @@ class PlantSupervisor:
         if not sim.at_rest:
             return False, (f"not re-armed: still braking (joint rates "
                            f"{sim.z[2]:.3g}, {sim.z[3]:.3g} rad/s)")
+        return True, self._await_new_session("rearms", f"re-armed at t = {sim.t:.6g} s")
+
+    def _await_new_session(self, counter: str, what: str) -> str:
+        """A new session, WAITING for its observer (the end of a re-arm and of a reset);
+        returns the logged message."""
         previous = self.session
         self.session = self._sessions()
         self.observer = None
         self.started = False
         self.status = Status.WAITING
         self.reason = f"waiting for an observer ready for session {self.session}"
-        self.counts["rearms"] += 1
+        self.counts[counter] += 1
         self.port.schedule("start", True)
         self._publish_state()
-        message = (f"re-armed at t = {sim.t:.6g} s: session {previous} -> "
-                   f"{self.session}, waiting for its observer")
+        message = f"{what}: session {previous} -> {self.session}, waiting for its observer"
         self.port.log("info", message)
-        return True, message
+        return message
 
     def _finish(self) -> None:
         self.finished = True
@@ -597,28 +601,16 @@ class PlantSupervisor:
             self.port.schedule("steps", False)
         else:  # lockstep: the plant clock runs on from here (/clock never goes back)
             self._base_ns = self.stamp()
-        previous = self.session
-        self.session = self._sessions()
         self.fault = None
         self.watchdog.disarm()
         self.sim.reset(self.z0)
         self.tip = self.dynamics.tip_position(self.z0)
         self.divergence = None
-        self.observer = None
         self.awaiting = None
         self._last_dt = 0.0
-        self.started = False
         self.finished = False
         self._measurements.clear()
-        self.status = Status.WAITING
-        self.reason = f"waiting for an observer ready for session {self.session}"
-        self.counts["resets"] += 1
-        self.port.schedule("start", True)
-        self._publish_state()
-        message = (f"plant reset to the initial state: session {previous} -> "
-                   f"{self.session}, waiting for its observer")
-        self.port.log("info", message)
-        return message
+        return self._await_new_session("resets", "plant reset to the initial state")
 
     # -- outputs
     def stamp(self) -> int:
