@@ -17,7 +17,8 @@ Topics (relative names; ``/`` + name in the root namespace)
     and ``observer_ready`` (ObserverReady; reliable, transient local).
 Start handshake
     After construction the plant draws a random non-zero ``session`` and waits at t = 0 in
-    status WAITING, publishing its state (with ``reason`` = what it waits for) every 0.1 s.
+    status WAITING, publishing its state (with ``reason`` = what it waits for) and the mirrors
+    every 0.1 s (also while holding or in FAULT).
     It starts (realtime: integrating; lockstep: publishing the first measurement) once an
     ObserverReady with its session and ``ready`` has arrived, the observer's tip subscription
     and command publisher are matched, ``min_state_subscribers`` holds and, with

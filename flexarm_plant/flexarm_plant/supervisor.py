@@ -684,9 +684,11 @@ class PlantSupervisor:
         self.port.state(self.state_report())
 
     def publish_status(self) -> None:
-        """While not running (waiting, holding, diverged, fault): the state, at a low rate."""
+        """While not running (waiting, holding, diverged, fault): the state and the standard
+        mirrors, at a low rate (a viewer that joins a waiting or held plant sees the arm)."""
         if self.status != Status.RUNNING:
             self._publish_state()
+            self.port.mirrors(True)
 
     # -- report
     def _lateness_report(self) -> dict:

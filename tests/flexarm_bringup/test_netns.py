@@ -293,19 +293,25 @@ def test_flexarm_run_netns_lockstep_equals_simulate_and_leaves_nothing(spawn, ro
           f"veth {link['veth']}")
 
 
-def _wait_running(child, timeout: float = 60.0) -> list[str]:
-    """The child's namespaces, once the loop runs (packets keep crossing the veth)."""
+def _wait_running(child, work, timeout: float = 60.0) -> list[str]:
+    """The child's namespaces, once the plant runs (its log says so) and packets cross the veth.
+
+    Packets alone do not tell: discovery crosses the veth too, and a run interrupted before the
+    plant started has no final state to report."""
     deadline = time.monotonic() + timeout
+    plant_log = work / "plant.log"
     while time.monotonic() < deadline:
         assert child.poll() is None, child.output()[-3000:]
         names = _own(child.pid)
         plant_side = [n for n in names if n.endswith("-a")]
-        if plant_side:
+        running = plant_log.is_file() and ": running" in plant_log.read_text(errors="replace")
+        if plant_side and running:
             done = subprocess.run(["ip", "-n", plant_side[0], "-json", "-s", "link", "show"],
                                   capture_output=True, text=True, check=False)
             if done.returncode == 0 and any(
                     d["ifname"] != "lo" and d["stats64"]["tx"]["packets"] > 600
                     for d in json.loads(done.stdout or "[]")):
+                time.sleep(0.5)  # the Monitor, across the veth, hears the running plant
                 return names
         time.sleep(0.2)
     raise AssertionError(f"the loop did not start: {child.output()[-3000:]}")
@@ -318,9 +324,11 @@ def _wait_running(child, timeout: float = 60.0) -> list[str]:
 def test_an_interrupted_netns_run_removes_its_namespaces(spawn, ros_env, tmp_path, signame):
     import signal
 
+    work = tmp_path / "work"
     child = spawn([*CLI[1:], "run", "--case", "fig8", "--dt", "0.001", "--mode", "lockstep",
-                   "--duration", "30", "--netns", "--link-loss", "1%", "--json"], name="run")
-    names = _wait_running(child)
+                   "--duration", "30", "--netns", "--link-loss", "1%", "--json",
+                   "--work-dir", str(work)], name="run")
+    names = _wait_running(child, work)
     assert len(names) == 2
     os.kill(child.pid, getattr(signal, signame))
     assert child.wait(timeout=60) == 130, child.output()[-3000:]

@@ -438,7 +438,8 @@ def test_signal_on_flexarm_run_leaves_a_complete_bag(tmp_path, ros_env, signum):
     log = open(tmp_path / "run.log", "wb")  # noqa: SIM115 - closed below
     proc = subprocess.Popen(
         [*flexarm_argv(), "run", "--case", "fig8", "--dt", "0.004", "--mode", "realtime",
-         "--duration", "60", "--record", str(bag), "--work-dir", str(work), "--json"],
+         "--duration", "60", "--record", str(bag), "--work-dir", str(work), "--json",
+         *SOAK_PRIORITY],
         env=ros_env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         ready = work / "recorder-ready.json"
